@@ -63,7 +63,9 @@ class EmbodimentSpec:
             kept = [m for m in mapping if m != -1]
             bad = [m for m in kept if not 0 <= m < MAX_DIM]
             if bad:
-                raise SchemaError(f"embodiment {self.name!r}: {kind}_map slots {bad} are outside 0..{MAX_DIM - 1}")
+                raise SchemaError(
+                    f"embodiment {self.name!r}: {kind}_map slots {bad} are outside 0..{MAX_DIM - 1}"
+                )
             if len(set(kept)) != len(kept):
                 raise SchemaError(f"embodiment {self.name!r}: {kind}_map {list(mapping)} reuses a slot")
 
@@ -90,7 +92,9 @@ class EmbodimentSpec:
         """
         x = np.asarray(x)
         if x.shape[-1] != MAX_DIM:
-            raise SchemaError(f"{self.name}: expected padded actions with last dim {MAX_DIM}, got shape {x.shape}")
+            raise SchemaError(
+                f"{self.name}: expected padded actions with last dim {MAX_DIM}, got shape {x.shape}"
+            )
         mapping = self.action_map if self.action_map is not None else tuple(range(self.action_dim))
         out = np.zeros((*x.shape[:-1], self.action_dim), dtype=x.dtype)
         for raw, slot in enumerate(mapping):
@@ -186,7 +190,9 @@ class Episode:
         """Raises :class:`SchemaError` naming the field when shapes or dtypes disagree."""
         eid = f"episode {self.episode_id!r}"
         if not self.instructions or not all(isinstance(s, str) and s.strip() for s in self.instructions):
-            raise SchemaError(f"{eid}: instructions must be a non-empty list of non-empty strings, got {self.instructions!r}")
+            raise SchemaError(
+                f"{eid}: instructions must be a non-empty list of non-empty strings, got {self.instructions!r}"
+            )
         a = self.actions
         if a.ndim != 2 or a.shape[1] != self.embodiment.action_dim:
             raise SchemaError(
@@ -198,7 +204,9 @@ class Episode:
             raise SchemaError(f"{eid}: an episode needs at least one step")
         p = self.proprio
         if p.shape != (T, self.embodiment.proprio_dim):
-            raise SchemaError(f"{eid}: proprio must be ({T}, {self.embodiment.proprio_dim}), got shape {p.shape}")
+            raise SchemaError(
+                f"{eid}: proprio must be ({T}, {self.embodiment.proprio_dim}), got shape {p.shape}"
+            )
         for cam, img in self.images.items():
             if img.dtype != np.uint8 or img.ndim != 4 or img.shape[0] != T or img.shape[3] != 3:
                 raise SchemaError(
@@ -262,7 +270,9 @@ def make_fragments(
     cams = list(cameras) if cameras is not None else episode.cameras
     unknown = [c for c in cams if c not in episode.images]
     if unknown:
-        raise SchemaError(f"episode {episode.episode_id!r} has no camera(s) {unknown}; it has {episode.cameras}")
+        raise SchemaError(
+            f"episode {episode.episode_id!r} has no camera(s) {unknown}; it has {episode.cameras}"
+        )
     acts, amask = episode.embodiment.pad_action(episode.actions)
     prop, pmask = episode.embodiment.pad_proprio(episode.proprio)
     T = episode.length

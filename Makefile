@@ -1,0 +1,34 @@
+# raea: the two commands of the README.
+#   make quickstart   install everything, then run the main job end to end on a small default
+#   make test         install what the tests need, then lint, type-check and run the default test suite
+# Both are idempotent: a finished install step is skipped.
+
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+RAEA   := $(VENV)/bin/raea
+OUT    ?= out/quickstart
+PYTEST_ARGS ?= -m "not slow"
+
+export MUJOCO_GL ?= egl
+export HF_HUB_OFFLINE := 1
+export TOKENIZERS_PARALLELISM := false
+
+.PHONY: install quickstart test lint slow-test
+
+install:
+	bash scripts/install.sh
+
+quickstart: install
+	bash scripts/quickstart.sh $(OUT)
+
+lint: install
+	$(VENV)/bin/ruff check src tests benchmarks
+	$(VENV)/bin/ruff format --check src tests benchmarks
+	$(VENV)/bin/mypy
+
+# pytest exit 5 ("no tests collected") is an error here: a suite that runs nothing must not pass.
+test: lint
+	$(PY) -m pytest $(PYTEST_ARGS) -q
+
+slow-test: install
+	$(PY) -m pytest -m slow -q
