@@ -1,0 +1,41 @@
+"""Frozen multi-modal encoders and their fusion (paper §3.2, "multi-modal encoders" P(.)).
+
+One pretrained CPU encoder per modality, each behind the small :class:`Encoder` interface (``modality``,
+``dim``, ``identity``, ``encode``), and :class:`MultiModalEncoder`, which projects every modality to one
+size with a fixed seeded projection, averages the present modalities and L2-normalises. Importing this
+package is cheap: torch, onnxruntime, sentence-transformers and faster-whisper load on first use.
+
+Example:
+    >>> enc = load_encoders(("text", "image"))
+    >>> q = enc.embed({"text": ["push the button down from above"]})  # (1, 512)
+"""
+
+from raea.encoders.audio import AudioConfig, AudioEncoder
+from raea.encoders.base import MODALITIES, Encoder, EncoderError, default_cache_dir, l2_normalize
+from raea.encoders.fusion import MultiModalEncoder, identity_digest, load_encoders, projection_matrix
+from raea.encoders.image import ImageConfig, ImageEncoder
+from raea.encoders.pointcloud import PointCloudConfig, PointCloudEncoder
+from raea.encoders.text import TextConfig, TextEncoder
+from raea.encoders.video import VideoConfig, VideoEncoder
+
+__all__ = [
+    "MODALITIES",
+    "AudioConfig",
+    "AudioEncoder",
+    "Encoder",
+    "EncoderError",
+    "ImageConfig",
+    "ImageEncoder",
+    "MultiModalEncoder",
+    "PointCloudConfig",
+    "PointCloudEncoder",
+    "TextConfig",
+    "TextEncoder",
+    "VideoConfig",
+    "VideoEncoder",
+    "default_cache_dir",
+    "identity_digest",
+    "l2_normalize",
+    "load_encoders",
+    "projection_matrix",
+]
