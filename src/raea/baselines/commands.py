@@ -1,0 +1,133 @@
+"""``raea baseline``: train/build the paper §4 baselines on the same demonstrations as RAEA.
+
+Examples::
+
+    raea baseline mlp --demos DS --out RUN     # pretrained-feature MLP (R3M-style)
+    raea baseline vinn --demos DS --out RUN    # nearest-neighbour action retrieval (VINN-style)
+
+Both write a RUN dir that ``raea eval --policy RUN`` rolls out.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+from raea.baselines.mlp import MLPConfig, train_mlp
+from raea.baselines.vinn import VINNConfig, build_vinn
+
+
+def _split(spec: str | None) -> list[str] | None:
+    return None if spec is None else [s.strip() for s in spec.split(",") if s.strip()]
+
+
+@dataclass(frozen=True)
+class _Data:
+    """Which demonstrations a baseline learns from."""
+
+    demos: Path
+    """LeRobot dataset folder."""
+    out: Path
+    """RUN dir to write."""
+    cameras: str | None = None
+    """Comma-separated cameras (default: all of the dataset's)."""
+    tasks: str | None = None
+    """Comma-separated tasks (default: all of the dataset's)."""
+    demos_per_task: int | None = None
+    """Use the first N episodes of each task (default: all)."""
+    cache_dir: Path | None = None
+    """Demo feature cache (default: $RAEA_CACHE/baseline-features)."""
+    progress: bool = True
+    """Show progress bars."""
+
+    def __post_init__(self) -> None:
+        if not self.demos.exists():
+            raise FileNotFoundError(f"--demos {str(self.demos)!r} does not exist")
+        if self.demos_per_task is not None and self.demos_per_task < 1:
+            raise ValueError(f"--demos-per-task must be >= 1, got {self.demos_per_task}")
+
+
+@dataclass(frozen=True)
+class MLPCommand(_Data):
+    """Train the pretrained-feature MLP policy (frozen EfficientNet-Lite0 + proprio -> MLP -> action)."""
+
+    steps: int = MLPConfig.steps
+    """Optimiser steps."""
+    batch_size: int = MLPConfig.batch_size
+    """Frames per step."""
+    lr: float = MLPConfig.lr
+    """AdamW learning rate."""
+    weight_decay: float = MLPConfig.weight_decay
+    """AdamW weight decay."""
+    hidden: int = MLPConfig.hidden
+    """Hidden layer width."""
+    layers: int = MLPConfig.layers
+    """Hidden layers."""
+    no_proprio: bool = False
+    """Do not feed proprioception."""
+    seed: int = 0
+    """Training seed."""
+
+    def run(self) -> Path:
+        cfg = MLPConfig(
+            hidden=self.hidden,
+            layers=self.layers,
+            steps=self.steps,
+            batch_size=self.batch_size,
+            lr=self.lr,
+            weight_decay=self.weight_decay,
+            use_proprio=not self.no_proprio,
+            seed=self.seed,
+        )
+        return train_mlp(
+            self.demos,
+            self.out,
+            config=cfg,
+            cameras=_split(self.cameras),
+            tasks=_split(self.tasks),
+            demos_per_task=self.demos_per_task,
+            cache_dir=self.cache_dir,
+            progress=self.progress,
+        )
+
+
+@dataclass(frozen=True)
+class VINNCommand(_Data):
+    """Build the VINN nearest-neighbour policy (k nearest demo frames, softmax(-distance) weights)."""
+
+    k: int = VINNConfig.k
+    """Neighbours per action."""
+    temperature: float = VINNConfig.temperature
+    """Softmax temperature on distances."""
+    seed: int = 0
+    """Recorded training seed (VINN is deterministic)."""
+
+    def run(self) -> Path:
+        return build_vinn(
+            self.demos,
+            self.out,
+            config=VINNConfig(self.k, self.temperature),
+            cameras=_split(self.cameras),
+            tasks=_split(self.tasks),
+            demos_per_task=self.demos_per_task,
+            seed=self.seed,
+            cache_dir=self.cache_dir,
+            progress=self.progress,
+        )
+
+
+def cli(argv: list[str], prog: str) -> int:
+    """Entry point of ``raea baseline``."""
+    try:
+        cmd = tyro.extras.subcommand_cli_from_dict(
+            {"mlp": MLPCommand, "vinn": VINNCommand}, args=argv, prog=prog
+        )
+        out = cmd.run()
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {out} (evaluate with: raea eval --policy {out} --suite metaworld --tasks ...)")
+    return 0

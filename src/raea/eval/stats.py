@@ -1,0 +1,189 @@
+"""Aggregating rollout outcomes into success rates with honest uncertainty (paper §4, "Evaluation").
+
+The paper reports mean success over runs; we add what a reader needs to judge it (DESIGN.md, evaluation
+protocol): the mean and spread (sample std, min, max) of the per-training-seed success rates, and a 95%
+Wilson score interval on the rollouts pooled over seeds. Never a single lucky seed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+Z95 = 1.959963984540054
+"""Two-sided 95% normal quantile."""
+
+ALL_TASKS_LABEL = "all"
+"""``Summary.task`` of the row that pools every task of a (suite, demos, method) group."""
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion.
+
+    Args:
+        successes: number of successful rollouts (0 <= successes <= n).
+        n: number of rollouts (> 0).
+        z: normal quantile (default: 95% two-sided).
+
+    Returns:
+        (low, high), both in [0, 1].
+
+    Raises:
+        ValueError: if the counts are impossible.
+    """
+    if n <= 0:
+        raise ValueError(f"Wilson interval needs at least one trial, got n={n}")
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must be in 0..n={n}, got successes={successes}")
+    if z <= 0:
+        raise ValueError(f"z must be positive, got z={z}")
+    p = successes / n
+    z2 = z * z
+    denom = 1.0 + z2 / n
+    centre = (p + z2 / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / denom
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == n else min(1.0, centre + half)
+    return low, high
+
+
+@dataclass(frozen=True)
+class Spread:
+    """Mean and spread of per-seed success rates.
+
+    Attributes:
+        mean: mean over seeds.
+        std: sample standard deviation (ddof=1); 0.0 with a single seed.
+        min: lowest per-seed rate.
+        max: highest per-seed rate.
+        n: number of seeds.
+    """
+
+    mean: float
+    std: float
+    min: float
+    max: float
+    n: int
+
+
+def spread(values: Sequence[float]) -> Spread:
+    """Mean, sample std, min and max of ``values`` (at least one)."""
+    if len(values) == 0:
+        raise ValueError("spread() needs at least one value, got an empty sequence")
+    n = len(values)
+    mean = sum(values) / n
+    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1)) if n > 1 else 0.0
+    return Spread(mean=mean, std=std, min=min(values), max=max(values), n=n)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """Pooled outcome of one evaluated cell: what :func:`summarise` consumes.
+
+    Attributes:
+        suite, task, demos, method: the group the cell belongs to.
+        train_seed: the policy's training seed.
+        successes: successful rollouts.
+        rollouts: rollouts run.
+    """
+
+    suite: str
+    task: str
+    demos: int | None
+    method: str
+    train_seed: int
+    successes: int
+    rollouts: int
+
+
+@dataclass(frozen=True)
+class Summary:
+    """Success of one (suite, task, demos, method) group over its training seeds.
+
+    Attributes:
+        suite, task, demos, method: the group; ``task == "all"`` pools every task.
+        successes, rollouts: pooled over seeds (and tasks for the "all" row).
+        rate: pooled success rate.
+        ci_low, ci_high: 95% Wilson interval on the pooled rollouts.
+        seeds: the training seeds, sorted.
+        seed_rates: success rate per seed, in ``seeds`` order.
+        over_seeds: mean and spread of ``seed_rates``.
+    """
+
+    suite: str
+    task: str
+    demos: int | None
+    method: str
+    successes: int
+    rollouts: int
+    rate: float
+    ci_low: float
+    ci_high: float
+    seeds: tuple[int, ...]
+    seed_rates: tuple[float, ...]
+    over_seeds: Spread
+
+
+def _summary(group: tuple[str, str, int | None, str], per_seed: dict[int, list[int]]) -> Summary:
+    seeds = tuple(sorted(per_seed))
+    k = sum(per_seed[s][0] for s in seeds)
+    n = sum(per_seed[s][1] for s in seeds)
+    rates = tuple(per_seed[s][0] / per_seed[s][1] for s in seeds)
+    low, high = wilson_interval(k, n)
+    suite, task, demos, method = group
+    return Summary(suite, task, demos, method, k, n, k / n, low, high, seeds, rates, spread(rates))
+
+
+def summarise(outcomes: Iterable[Outcome], *, pool_tasks: bool = True) -> list[Summary]:
+    """Groups cell outcomes by (suite, task, demos, method) and summarises each over training seeds.
+
+    Args:
+        outcomes: one per evaluated cell; a (group, seed) pair may appear once only.
+        pool_tasks: also add, per (suite, demos, method), a ``task="all"`` row whose per-seed rate pools
+            that seed's rollouts over every task (with equal rollouts per task this is the task mean).
+
+    Returns:
+        Summaries sorted by (suite, demos, method, task), the "all" row last within its group.
+
+    Raises:
+        ValueError: on a duplicated (group, seed) cell or a cell with no rollouts.
+    """
+    per_task: dict[tuple[str, str, int | None, str], dict[int, list[int]]] = defaultdict(dict)
+    pooled: dict[tuple[str, str, int | None, str], dict[int, list[int]]] = defaultdict(dict)
+    for o in outcomes:
+        if o.rollouts <= 0:
+            raise ValueError(
+                f"cell {o.task}/{o.method}/seed {o.train_seed} has no rollouts (rollouts={o.rollouts})"
+            )
+        group = (o.suite, o.task, o.demos, o.method)
+        if o.train_seed in per_task[group]:
+            raise ValueError(f"duplicate cell for {group} at train seed {o.train_seed}")
+        per_task[group][o.train_seed] = [o.successes, o.rollouts]
+        acc = pooled[(o.suite, ALL_TASKS_LABEL, o.demos, o.method)].setdefault(o.train_seed, [0, 0])
+        acc[0] += o.successes
+        acc[1] += o.rollouts
+    rows = [_summary(g, s) for g, s in per_task.items()]
+    if pool_tasks:
+        rows += [_summary(g, s) for g, s in pooled.items()]
+
+    def order(r: Summary) -> tuple:
+        return (r.suite, -1 if r.demos is None else r.demos, r.method, r.task == ALL_TASKS_LABEL, r.task)
+
+    return sorted(rows, key=order)
+
+
+def format_table(rows: Sequence[Summary]) -> str:
+    """A plain-text table of summaries: one line per row, percentages with intervals and seed spread."""
+    header = f"{'task':<28} {'method':<18} {'demos':>5} {'seeds':>5} {'success':>9} {'rate':>6}  95% Wilson      mean±std over seeds"
+    lines = [header, "-" * len(header)]
+    for r in rows:
+        demos = "-" if r.demos is None else str(r.demos)
+        s = r.over_seeds
+        lines.append(
+            f"{r.task:<28} {r.method:<18} {demos:>5} {s.n:>5} {r.successes:>4}/{r.rollouts:<4} "
+            f"{100 * r.rate:5.1f}%  [{100 * r.ci_low:5.1f}, {100 * r.ci_high:5.1f}]  "
+            f"{100 * s.mean:5.1f} ± {100 * s.std:4.1f} (min {100 * s.min:.0f}, max {100 * s.max:.0f})"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,95 @@
+"""The pretrained-feature MLP: learns a known map, trains on collected demos, save/load, CLI, roll-out."""
+
+import numpy as np
+import pytest
+import torch
+
+from raea.baselines.commands import cli
+from raea.baselines.features import DemoFeatures
+from raea.baselines.mlp import MLPConfig, MLPPolicy, fit_mlp
+from raea.datasets.lerobot import LeRobotDataset
+from raea.eval.policies import load_policy
+from raea.eval.rollout import evaluate_policy
+
+
+def _synthetic(n=512, seed=0) -> tuple[DemoFeatures, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    f = rng.normal(size=(n, 8)).astype(np.float32)
+    p = rng.normal(size=(n, 4)).astype(np.float32)
+    w = rng.normal(size=(12, 4)).astype(np.float32) * 0.3
+    a = np.tanh(np.concatenate([f, p], 1) @ w).astype(np.float32)
+    z = np.zeros(n, np.int64)
+    return DemoFeatures(f, p, a, z, z, ("t-v3",), ("corner",), 64, {"t-v3": 1}, "fake", {}), a
+
+
+def test_fit_learns_a_known_map():
+    feats, a = _synthetic()
+    net, stats, loss = fit_mlp(feats, MLPConfig(steps=600, batch_size=128, seed=0), progress=False)
+    x = (np.concatenate([feats.features, feats.proprio], 1) - stats["x_mean"]) / stats["x_std"]
+    with torch.no_grad():
+        pred = net(torch.from_numpy(x.astype(np.float32))).numpy() * stats["a_std"] + stats["a_mean"]
+    baseline = np.mean((a - a.mean(0)) ** 2)
+    assert np.mean((pred - a) ** 2) < 0.05 * baseline  # far better than predicting the mean
+    assert loss < 0.1
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="steps must be >= 1, got 0"):
+        MLPConfig(steps=0)
+    with pytest.raises(ValueError, match="lr"):
+        MLPConfig(lr=-1.0)
+
+
+def test_train_load_act_and_roll_out(tiny_demos, tmp_path, cache, monkeypatch):
+    monkeypatch.setenv("RAEA_CACHE", str(tmp_path / "raea-cache"))
+    out = tmp_path / "mlp"
+    rc = cli(
+        [
+            "mlp",
+            "--demos",
+            str(tiny_demos),
+            "--out",
+            str(out),
+            "--steps",
+            "300",
+            "--seed",
+            "1",
+            "--cache-dir",
+            str(cache),
+            "--no-progress",
+        ],
+        "raea baseline",
+    )
+    assert rc == 0 and (out / "model.safetensors").is_file()
+    p1, p2 = load_policy(out), MLPPolicy.from_pretrained(out)
+    assert isinstance(p1, MLPPolicy)
+    ep = LeRobotDataset(tiny_demos).load_episode(0)
+    errs = []
+    for t in range(0, ep.length, 10):
+        obs = {"images": {c: ep.images[c][t] for c in ep.images}, "proprio": ep.proprio[t], "task": ep.task}
+        a1, a2 = p1.select_action(obs), p2.select_action(obs)
+        assert a1.dtype == np.float32 and a1.shape == (4,)
+        np.testing.assert_array_equal(a1, a2)  # save -> load is exact
+        errs.append(np.mean((a1 - ep.actions[t]) ** 2))
+    assert np.mean(errs) < 0.25 * np.mean(ep.actions.var(0)) + 1e-3  # it fits its training frames
+    res = evaluate_policy(
+        out,
+        ["drawer-open-v3"],
+        out=tmp_path / "eval",
+        rollouts=1,
+        seeds=[0],
+        videos=0,
+        workers=1,
+        max_steps=15,
+        progress=False,
+    )
+    assert res.cells[0].n == 1 and res.cells[0].key.method == "mlp" and res.cells[0].key.train_seed == 1
+    with pytest.raises(ValueError, match="policy_type is 'mlp', expected 'vinn'"):
+        from raea.baselines.vinn import VINNPolicy
+
+        VINNPolicy.from_pretrained(out)
+
+
+def test_cli_errors(tmp_path, capsys):
+    assert cli(["mlp", "--demos", str(tmp_path / "none"), "--out", str(tmp_path / "o")], "raea baseline") == 2
+    assert "none" in " ".join(capsys.readouterr().err.split())

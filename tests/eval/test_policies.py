@@ -1,0 +1,151 @@
+"""RUN-dir configs, load_policy dispatch, policy checksums and the leakage guard."""
+
+import json
+import sys
+
+import numpy as np
+import pytest
+from eval_synth import make_run
+
+from raea.eval.policies import (
+    ExpertPolicy,
+    LeakageError,
+    RandomPolicy,
+    check_leakage,
+    load_policy,
+    policy_checksum,
+    read_run_config,
+)
+
+
+def test_read_run_config_defaults_and_method(tmp_path):
+    cfg = read_run_config(
+        make_run(tmp_path, "a", {"policy_type": "raea", "retrieval": False, "num_demos": 10, "seed": 2})
+    )
+    assert (cfg.method, cfg.num_demos, cfg.seed, cfg.bank_path, cfg.cameras) == (
+        "raea-noretrieval",
+        10,
+        2,
+        None,
+        (),
+    )
+    assert (
+        read_run_config(make_run(tmp_path, "b", {"policy_type": "vinn", "method": "vinn-k4"})).method
+        == "vinn-k4"
+    )
+
+
+def test_unknown_policy_type_suggests(tmp_path):
+    run = make_run(tmp_path, "bad", {"policy_type": "expret"})
+    with pytest.raises(ValueError, match=r"'expret'.*did you mean 'expert'"):
+        read_run_config(run)
+
+
+def test_missing_run_and_bad_json(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope"):
+        read_run_config(tmp_path / "nope")
+    (tmp_path / "j").mkdir()
+    (tmp_path / "j" / "config.json").write_text("{")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        read_run_config(tmp_path / "j")
+
+
+def test_load_policy_dispatch(expert_run, random_run):
+    assert isinstance(load_policy(expert_run), ExpertPolicy)
+    rnd = load_policy(random_run)
+    assert isinstance(rnd, RandomPolicy)
+    a = rnd.select_action({})
+    assert a.dtype == np.float32 and a.shape == (4,) and np.all(np.abs(a) <= 1)
+
+
+def test_expert_policy_acts_on_state():
+    from raea.sim.metaworld import MetaWorldEnv
+
+    with MetaWorldEnv("drawer-open-v3", render=False) as env:
+        obs = env.reset(seed=5)
+        got = ExpertPolicy().select_action({**obs, "task": "drawer-open-v3"})
+        np.testing.assert_array_equal(got, env.expert_action(obs))
+    with pytest.raises(ValueError, match="drawer-open-v3"):
+        ExpertPolicy().select_action({"task": "drawer-opn-v3", "state": obs["state"]})
+
+
+def test_checksum_tracks_files_but_not_subfolders(tmp_path):
+    run = make_run(tmp_path, "r", {"policy_type": "random"})
+    c0 = policy_checksum(run)
+    (run / "eval").mkdir()
+    (run / "eval" / "x.json").write_text("{}")
+    (run / ".config.json.tmp").write_text("junk")
+    assert policy_checksum(run) == c0
+    (run / "weights.npz").write_bytes(b"123")
+    c1 = policy_checksum(run)
+    (run / "weights.npz").write_bytes(b"124")
+    assert len({c0, c1, policy_checksum(run)}) == 3
+
+
+def _fake_bank(root, tasks, episodes=()):
+    bank = root / "bank"
+    bank.mkdir()
+    (bank / "manifest.json").write_text(
+        json.dumps({"tasks": {t: 5 for t in tasks}, "episodes": list(episodes)})
+    )
+    return bank
+
+
+@pytest.fixture
+def no_bank_module(monkeypatch):
+    """Makes ``import raea.bank`` fail so that the guard reads manifest.json (the fallback path)."""
+    monkeypatch.setitem(sys.modules, "raea.bank", None)
+
+
+def test_leakage_guard_refuses_an_evaluated_task_in_the_bank(tmp_path, no_bank_module):
+    bank = _fake_bank(tmp_path, ["hammer-v3", "drawer-open-v3", "door-open-v3"])
+    cfg = read_run_config(make_run(tmp_path, "p", {"policy_type": "random", "bank_path": str(bank)}))
+    with pytest.raises(LeakageError, match=r"\['drawer-open-v3', 'hammer-v3'\]"):
+        check_leakage(cfg, ["drawer-open-v3", "hammer-v3", "assembly-v3"], [1_000_000_000])
+    check_leakage(cfg, ["assembly-v3"], [1_000_000_000])  # disjoint: allowed
+
+
+def test_leakage_guard_refuses_an_evaluated_episode_in_the_bank(tmp_path, no_bank_module):
+    bank = _fake_bank(tmp_path, ["door-open-v3"], episodes=["door-open-v3/000001", "assembly-v3/000003"])
+    cfg = read_run_config(make_run(tmp_path, "p", {"policy_type": "random", "bank_path": str(bank)}))
+    with pytest.raises(LeakageError, match="assembly-v3/000003"):
+        check_leakage(cfg, ["assembly-v3"], [1_000_000_000])
+
+
+def test_leakage_guard_needs_the_bank_to_exist(tmp_path):
+    cfg = read_run_config(
+        make_run(tmp_path, "p", {"policy_type": "random", "bank_path": str(tmp_path / "gone")})
+    )
+    with pytest.raises(FileNotFoundError, match="gone"):
+        check_leakage(cfg, ["assembly-v3"], [1_000_000_000])
+
+
+def test_leakage_guard_refuses_demos_recorded_at_an_evaluation_seed(tmp_path):
+    from raea.datasets.lerobot import LeRobotWriter
+    from raea.schema import EmbodimentSpec, Episode
+
+    emb = EmbodimentSpec("sawyer-metaworld", ("dx", "dy", "dz", "g"), ("x", "y", "z", "o"))
+    rng = np.random.default_rng(0)
+    demos = tmp_path / "demos"
+    with LeRobotWriter(
+        demos, embodiment=emb, fps=80.0, robot_type="sawyer", source="metaworld", cameras={"corner": (16, 16)}
+    ) as w:
+        for k, seed in enumerate([7, 1_000_000_001]):
+            w.add_episode(
+                Episode(
+                    "metaworld",
+                    emb,
+                    f"drawer-open-v3/{k:06d}",
+                    "drawer-open-v3",
+                    ["open it"],
+                    {"corner": rng.integers(0, 255, (3, 16, 16, 3), np.uint8)},
+                    np.zeros((3, 4), np.float32),
+                    np.zeros((3, 4), np.float32),
+                    seed=seed,
+                )
+            )
+    cfg = read_run_config(make_run(tmp_path, "p", {"policy_type": "mlp", "demos_path": str(demos)}))
+    with pytest.raises(LeakageError, match=r"\('drawer-open-v3', 1000000001\)"):
+        check_leakage(cfg, ["drawer-open-v3"], [1_000_000_000, 1_000_000_001])
+    check_leakage(cfg, ["drawer-open-v3"], [1_000_000_000])  # other eval seeds: allowed
+    check_leakage(cfg, ["hammer-v3"], [1_000_000_001])  # same seed, other task: a different episode

@@ -1,0 +1,191 @@
+"""The harness in the real simulator: known answers (expert ~100%, random 0%), resume, recompute, videos."""
+
+import json
+
+import numpy as np
+import pytest
+from eval_synth import make_run
+
+import raea.eval.rollout as rollout
+from raea.cli import main
+from raea.eval.cells import CellKey, cell_path
+from raea.eval.policies import LeakageError, load_policy
+from raea.eval.rollout import SEED_STRIDE, eval_env_seed, evaluate_policy
+from raea.eval.video import read_mp4_frames
+from raea.sim.metaworld import EVAL_SEED_BASE
+
+TASK = "drawer-open-v3"
+
+
+def test_eval_seeds_are_disjoint_from_demo_seeds():
+    seeds = {eval_env_seed(s, r) for s in range(3) for r in range(50)}
+    assert len(seeds) == 150 and min(seeds) == EVAL_SEED_BASE
+    assert eval_env_seed(1, 0) == EVAL_SEED_BASE + SEED_STRIDE
+    with pytest.raises(ValueError, match="rollout_index"):
+        eval_env_seed(0, SEED_STRIDE)
+
+
+def test_expert_succeeds_and_random_fails(tmp_path, expert_run, random_run):
+    out = tmp_path / "out"
+    expert = evaluate_policy(
+        expert_run, [TASK], out=out, rollouts=3, seeds=[0], videos=1, workers=1, progress=False
+    )
+    (cell,) = expert.cells
+    assert (cell.successes, cell.n) == (3, 3)
+    assert all(
+        r.env_seed >= EVAL_SEED_BASE and r.steps < 500 for r in cell.rollouts
+    )  # stopped at first success
+    assert len({r.env_seed for r in cell.rollouts}) == 3
+    video = out / cell.rollouts[0].video
+    frames = read_mp4_frames(video)
+    assert frames.shape == (cell.rollouts[0].steps + 1, 64, 64, 3)
+    assert cell.rollouts[1].video is None
+    rnd = evaluate_policy(
+        random_run, [TASK], out=out, rollouts=3, seeds=[0], videos=0, workers=1, progress=False
+    )
+    (cell,) = rnd.cells
+    assert (cell.successes, cell.n) == (0, 3)
+    assert all(r.steps == 500 for r in cell.rollouts)
+
+
+def test_resume_skips_finished_cells_and_recomputes_changed_ones(tmp_path, expert_run):
+    out = tmp_path / "out"
+    kw = dict(out=out, seeds=[0], videos=0, workers=1, progress=False)
+    first = evaluate_policy(expert_run, [TASK], rollouts=2, **kw)
+    assert (first.executed_rollouts, first.reused_cells) == (2, 0)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(
+            rollout, "load_policy", lambda run_dir: pytest.fail("a finished cell must not load the policy")
+        )
+        again = evaluate_policy(expert_run, [TASK], rollouts=2, **kw)
+    assert (again.executed_rollouts, again.reused_cells) == (0, 1)
+    assert again.cells[0].rollouts == first.cells[0].rollouts
+    more = evaluate_policy(expert_run, [TASK], rollouts=3, **kw)  # rollouts changed
+    assert (more.executed_rollouts, more.reused_cells) == (3, 0)
+    cfg = json.loads((expert_run / "config.json").read_text())
+    (expert_run / "config.json").write_text(
+        json.dumps({**cfg, "note": "retrained"})
+    )  # policy checksum changed
+    changed = evaluate_policy(expert_run, [TASK], rollouts=3, **kw)
+    assert changed.executed_rollouts == 3
+    assert json.loads(cell_path(out, changed.cells[0].key).read_text())["params"]["rollouts"] == 3
+
+
+def test_interrupted_evaluation_resumes_where_it_stopped(tmp_path, expert_run, monkeypatch):
+    tasks = [TASK, "button-press-topdown-v3"]
+    out = tmp_path / "out"
+
+    class Crashing:
+        def __init__(self):
+            self.inner, self.resets = load_policy(expert_run), 0
+
+        def reset(self):
+            self.resets += 1
+            if self.resets > 2:
+                raise KeyboardInterrupt  # the "kill" arrives during the second task's first rollout
+            self.inner.reset()
+
+        def select_action(self, obs):
+            return self.inner.select_action(obs)
+
+    monkeypatch.setattr(rollout, "load_policy", lambda run_dir: Crashing())
+    with pytest.raises(KeyboardInterrupt):
+        evaluate_policy(
+            expert_run, tasks, out=out, rollouts=2, seeds=[0], videos=0, workers=1, progress=False
+        )
+    monkeypatch.undo()
+    assert cell_path(out, CellKey("metaworld", TASK, None, 0, "expert")).is_file()
+    resumed = evaluate_policy(
+        expert_run, tasks, out=out, rollouts=2, seeds=[0], videos=0, workers=1, progress=False
+    )
+    assert (resumed.executed_rollouts, resumed.reused_cells) == (2, 1)
+    assert [c.key.task for c in resumed.cells] == tasks
+    assert [c.successes for c in resumed.cells] == [2, 2]
+
+
+def test_process_pool_matches_in_process(tmp_path, expert_run):
+    kw = dict(rollouts=2, seeds=[0, 1], videos=0, progress=False)
+    pooled = evaluate_policy(expert_run, [TASK], out=tmp_path / "a", workers=2, **kw)
+    inline = evaluate_policy(expert_run, [TASK], out=tmp_path / "b", workers=1, **kw)
+    strip = [(r.env_seed, r.success, r.steps, r.instruction) for r in pooled.cells[0].rollouts]
+    assert strip == [(r.env_seed, r.success, r.steps, r.instruction) for r in inline.cells[0].rollouts]
+    assert {r.seed_index for r in pooled.cells[0].rollouts} == {0, 1}
+
+
+def test_leakage_guard_stops_the_evaluation(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "raea.bank", None)  # read the manifest directly
+    bank = tmp_path / "bank"
+    bank.mkdir()
+    (bank / "manifest.json").write_text(json.dumps({"tasks": [TASK, "door-open-v3"]}))
+    run = make_run(tmp_path, "leaky", {"policy_type": "expert", "bank_path": str(bank)})
+    with pytest.raises(LeakageError, match=TASK):
+        evaluate_policy(run, [TASK], out=tmp_path / "out", rollouts=1, seeds=[0], workers=1, progress=False)
+    assert not (tmp_path / "out" / "cells").exists()
+
+
+def test_cli_interface_prints_the_success_rate(tmp_path, expert_run, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    rc = main(
+        [
+            "eval",
+            "--policy",
+            str(expert_run),
+            "--suite",
+            "metaworld",
+            "--tasks",
+            TASK,
+            "--rollouts",
+            "2",
+            "--seeds",
+            "0",
+            "--no-progress",
+        ]
+    )
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert f"{TASK}" in out and "success rate 1.000 (2/2)" in out and "100.0%" in out
+    assert len(list((tmp_path / "runs" / "eval" / "videos").rglob("*.mp4"))) == 2
+
+
+def _exit_code(argv: list[str]) -> int:
+    try:
+        return main(argv)
+    except SystemExit as e:  # tyro reports config validation errors itself and exits with 2
+        return int(e.code or 0)
+
+
+def test_cli_reports_user_errors(tmp_path, expert_run, capsys):
+    assert (
+        _exit_code(["eval", "--policy", str(expert_run), "--tasks", "drawer-opn-v3", "--rollouts", "1"]) == 2
+    )
+    assert "drawer-open-v3" in capsys.readouterr().err
+    assert _exit_code(["eval", "--policy", str(expert_run), "--suite", "metawrld"]) == 2
+    assert "did you mean 'metaworld'" in " ".join(capsys.readouterr().err.split())
+    assert _exit_code(["eval", "--policy", str(expert_run), "--seeds", "0,x"]) == 2
+    assert "'x'" in capsys.readouterr().err
+    assert _exit_code(["eval", "--policy", str(tmp_path / "missing"), "--tasks", "drawer-open-v3"]) == 2
+    assert "missing" in capsys.readouterr().err
+
+
+def test_random_policy_rollout_is_bounded(tmp_path):
+    from raea.eval.policies import RandomPolicy
+    from raea.eval.rollout import run_episode
+    from raea.sim.metaworld import MetaWorldEnv
+
+    with MetaWorldEnv(TASK, render=False) as env:
+        ep = run_episode(RandomPolicy(seed=1), env, TASK, EVAL_SEED_BASE, "Open the drawer.", max_steps=25)
+    assert (ep.success, ep.steps, ep.frames) == (False, 25, None)
+    assert np.isfinite(ep.seconds)
+
+
+def test_parse_seeds():
+    from raea.eval.commands import parse_seeds
+
+    assert parse_seeds("0") == (0,)
+    assert parse_seeds("0,2, 5") == (0, 2, 5)
+    assert parse_seeds("0-3,7") == (0, 1, 2, 3, 7)
+    for bad in ("", "1,1", "-2", "a"):
+        with pytest.raises(ValueError):
+            parse_seeds(bad)

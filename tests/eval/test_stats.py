@@ -1,0 +1,88 @@
+"""Known-answer tests for the success statistics (Wilson interval, spread over seeds, aggregation)."""
+
+import math
+
+import pytest
+
+from raea.eval.stats import ALL_TASKS_LABEL, Outcome, format_table, spread, summarise, wilson_interval
+
+# Reference values: statsmodels.stats.proportion.proportion_confint(k, n, alpha=0.05, method="wilson").
+WILSON_REFERENCE = {
+    (0, 10): (0.0, 0.2775327998628892),
+    (5, 10): (0.2365930905930009, 0.7634069094069991),
+    (10, 10): (0.7224672001371107, 1.0),
+}
+
+
+@pytest.mark.parametrize(("k", "n"), list(WILSON_REFERENCE))
+def test_wilson_matches_reference(k, n):
+    low, high = wilson_interval(k, n)
+    ref_low, ref_high = WILSON_REFERENCE[(k, n)]
+    assert low == pytest.approx(ref_low, abs=1e-9)
+    assert high == pytest.approx(ref_high, abs=1e-9)
+
+
+@pytest.mark.parametrize(("k", "n"), [(1, 30), (7, 13), (29, 30)])
+def test_wilson_endpoints_solve_the_score_equation(k, n):
+    # The Wilson interval is {p : |k/n - p| <= z * sqrt(p (1 - p) / n)}; its ends satisfy it with equality.
+    z = 1.959963984540054
+    for p in wilson_interval(k, n):
+        assert abs(k / n - p) == pytest.approx(z * math.sqrt(p * (1 - p) / n), abs=1e-12)
+
+
+def test_wilson_is_symmetric_and_narrows_with_n():
+    lo, hi = wilson_interval(3, 10)
+    lo2, hi2 = wilson_interval(7, 10)
+    assert lo == pytest.approx(1 - hi2) and hi == pytest.approx(1 - lo2)
+    assert (wilson_interval(50, 100)[1] - wilson_interval(50, 100)[0]) < (hi - lo)
+
+
+@pytest.mark.parametrize(("k", "n"), [(0, 0), (-1, 10), (11, 10)])
+def test_wilson_rejects_impossible_counts(k, n):
+    with pytest.raises(ValueError, match=str(n)):
+        wilson_interval(k, n)
+
+
+def test_spread_known_answer():
+    s = spread([0.2, 0.4, 0.6])
+    assert s.mean == pytest.approx(0.4)
+    assert s.std == pytest.approx(0.2)  # sample std (ddof=1)
+    assert (s.min, s.max, s.n) == (0.2, 0.6, 3)
+    assert spread([0.5]).std == 0.0
+    with pytest.raises(ValueError):
+        spread([])
+
+
+def _o(task, seed, k, n, method="mlp", demos=10):
+    return Outcome("metaworld", task, demos, method, seed, k, n)
+
+
+def test_summarise_pools_rollouts_and_spreads_over_seeds():
+    outcomes = [
+        _o("a-v3", 0, 2, 10),
+        _o("a-v3", 1, 4, 10),
+        _o("a-v3", 2, 6, 10),
+        _o("b-v3", 0, 10, 10),
+        _o("b-v3", 1, 10, 10),
+        _o("b-v3", 2, 10, 10),
+        _o("a-v3", 0, 1, 10, method="vinn"),
+    ]
+    rows = {(r.method, r.task): r for r in summarise(outcomes)}
+    a = rows[("mlp", "a-v3")]
+    assert (a.successes, a.rollouts, a.seeds) == (12, 30, (0, 1, 2))
+    assert a.rate == pytest.approx(0.4)
+    assert (a.ci_low, a.ci_high) == pytest.approx(wilson_interval(12, 30))
+    assert a.over_seeds.mean == pytest.approx(0.4) and a.over_seeds.std == pytest.approx(0.2)
+    pooled = rows[("mlp", ALL_TASKS_LABEL)]
+    assert (pooled.successes, pooled.rollouts) == (42, 60)
+    assert pooled.seed_rates == pytest.approx((0.6, 0.7, 0.8))  # per seed: mean of the two tasks
+    assert pooled.over_seeds.std == pytest.approx(0.1)
+    assert rows[("vinn", "a-v3")].over_seeds.n == 1
+    assert math.isclose(rows[("vinn", ALL_TASKS_LABEL)].rate, 0.1)
+    table = format_table(list(rows.values()))
+    assert "a-v3" in table and "40.0%" in table
+
+
+def test_summarise_refuses_duplicate_cells():
+    with pytest.raises(ValueError, match="duplicate"):
+        summarise([_o("a-v3", 0, 1, 2), _o("a-v3", 0, 2, 2)])
