@@ -1,0 +1,220 @@
+"""The policy retriever R: r(q, m) = E_Q(q)^T E_M(m), top-k with the paper's diversity rule (paper §3.2).
+
+- Relevance: maximum inner product search between the fused query and the bank's memory vectors.
+- Input modality: the query is the instruction, the observation, or both (any subset; missing modalities
+  are skipped by the fusion, as in the bank).
+- Diversity: a candidate is skipped when its relevance to the query exceeds ``diversity_threshold`` (a
+  near-duplicate of the query) or when its memory vector's cosine with an already kept fragment exceeds it;
+  the search over-fetches ``k * overfetch`` candidates and re-searches with a larger k until ``k`` survive
+  or the allowed set is exhausted.
+- Query dropout ("random token dropout of the query ... approximately 70% of tokens"): the query has no
+  tokens here (pooled encoder vectors), so we read "tokens" as the query's feature elements: in training a
+  random ``query_dropout`` fraction of each feature vector's elements is zeroed before fusion (then the
+  projection re-normalises). Given already fused queries, the same is applied to the fused vector's
+  elements, which are re-normalised.
+- Leakage guard: include/exclude :class:`~raea.bank.filters.Filter`; training passes the query's own episode
+  in ``exclude``.
+
+Measured (``benchmarks/bench_retrieval.py``, 50 Meta-World tasks, held-out episodes, unseen paraphrases,
+text+image queries, k=4): our fused memory vectors of one task and instruction are mostly > 0.9 similar,
+so the paper's threshold 0.9 raises the distinct episodes in the top-4 from 2.38 to 3.27 but lowers
+same-task precision@4 from 0.87 to 0.435 and top-1 from 0.915 to 0.565 (the best match of a held-out query
+is often > 0.9 similar to the query itself); 0.97 gives 0.70 / 0.905 / 2.55 episodes, 0.99 gives
+0.84 / 0.915 / 2.35. The default stays the paper's 0.9; which one helps the policy is for the training runs
+to decide.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from raea.bank.filters import Filter
+from raea.bank.index import EMPTY_SCORE
+from raea.bank.store import MemoryBank
+
+QUERY_KEYS = ("instr_vec", "obs_vec")
+
+
+@dataclass(frozen=True)
+class RetrieverConfig:
+    """Retrieval parameters.
+
+    Attributes:
+        k: fragments returned per query.
+        diversity_threshold: skip a candidate whose similarity to the query or to a kept fragment exceeds
+            this (paper: 0.9); ``None`` turns the rule off (plain top-k).
+        overfetch: candidates fetched per wanted result before the diversity rule.
+        query_dropout: fraction of query feature elements dropped when ``training=True`` (paper: ~0.7).
+    """
+
+    k: int = 4
+    diversity_threshold: float | None = 0.9
+    overfetch: int = 8
+    query_dropout: float = 0.7
+
+    def __post_init__(self) -> None:
+        if self.k < 1:
+            raise ValueError(f"RetrieverConfig.k must be >= 1, got {self.k}")
+        if self.overfetch < 1:
+            raise ValueError(f"RetrieverConfig.overfetch must be >= 1, got {self.overfetch}")
+        if not 0.0 <= self.query_dropout < 1.0:
+            raise ValueError(f"RetrieverConfig.query_dropout must be in [0, 1), got {self.query_dropout}")
+        if self.diversity_threshold is not None and not -1.0 <= self.diversity_threshold <= 1.0:
+            raise ValueError(
+                f"RetrieverConfig.diversity_threshold must be in [-1, 1] or None, got {self.diversity_threshold}"
+            )
+
+
+def drop_elements(x: np.ndarray, rate: float, rng: np.random.Generator) -> np.ndarray:
+    """Zeroes ``round(rate * d)`` randomly chosen elements of each row of ``x`` ``(B, d)`` (a copy)."""
+    x = np.array(x, dtype=np.float32, copy=True)
+    n_drop = int(round(rate * x.shape[1]))
+    if n_drop == 0:
+        return x
+    cols = np.argsort(rng.random(x.shape), axis=1)[:, :n_drop]
+    np.put_along_axis(x, cols, 0.0, axis=1)
+    return x
+
+
+def select_diverse(
+    scores: np.ndarray, ids: np.ndarray, vectors: np.ndarray, k: int, threshold: float | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy diversity rule over one query's ranked candidates.
+
+    Args:
+        scores: ``(K,)`` relevance to the query, best first.
+        ids: ``(K,)`` candidate ids (``-1`` = none).
+        vectors: ``(K, dim)`` the candidates' memory vectors.
+        k: results wanted.
+        threshold: similarity above which a candidate is skipped; ``None`` = keep the top ``k``.
+
+    Returns:
+        the kept candidates' positions in ``ids`` (at most ``k``), and their ids.
+    """
+    blocked = ids < 0
+    if threshold is not None:
+        blocked = blocked | (scores > threshold)  # near-duplicates of the query
+    kept: list[int] = []
+    while len(kept) < k:
+        free = np.flatnonzero(~blocked)
+        if not len(free):
+            break
+        j = int(free[0])  # the best remaining candidate
+        kept.append(j)
+        blocked[j] = True
+        if threshold is not None:
+            blocked |= (vectors @ vectors[j]) > threshold  # near-duplicates of a kept fragment
+    pos = np.asarray(kept, dtype=np.int64)
+    return pos, ids[pos]
+
+
+class Retriever:
+    """Top-k diverse retrieval from a :class:`MemoryBank` with the encoder that built it.
+
+    Raises:
+        ValueError: the encoder's identity differs from the bank's (both are named).
+    """
+
+    def __init__(self, bank: MemoryBank, encoder: Any, config: RetrieverConfig = RetrieverConfig()) -> None:
+        mine = json.loads(json.dumps(encoder.identity(), sort_keys=True))
+        theirs = bank.manifest["encoder"]
+        if mine != theirs:
+            raise ValueError(
+                f"encoder identity mismatch: the bank at {bank.root} was built with {theirs}, but the query "
+                f"encoder is {mine}; rebuild the bank or load the bank's encoders"
+            )
+        self.bank, self.encoder, self.config = bank, encoder, config
+
+    def query_vectors(
+        self, *, instr_vec: np.ndarray | None = None, obs_vec: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Fused ``(B, dim)`` queries from raw cached features, with the bank's projection.
+
+        Args:
+            instr_vec: ``(B, 384)`` text-encoder vectors of the instruction (an all-zero row = absent).
+            obs_vec: ``(B, 1280)`` image-encoder pooled vectors (mean over cameras; all-zero row = absent).
+        """
+        parts: dict[str, np.ndarray] = {}
+        if instr_vec is not None:
+            parts["text"] = self.encoder.project("text", np.asarray(instr_vec, np.float32))
+        if obs_vec is not None:
+            parts["image"] = self.encoder.project("image", np.asarray(obs_vec, np.float32))
+        if not parts:
+            raise ValueError("query_vectors needs instr_vec, obs_vec or both; got neither")
+        rows = {k: v.shape[0] for k, v in parts.items()}
+        if len(set(rows.values())) != 1:
+            raise ValueError(f"instr_vec and obs_vec must have the same batch size, got {rows}")
+        return np.asarray(self.encoder.fuse(parts), np.float32)
+
+    def _training_queries(
+        self, queries: np.ndarray | Mapping[str, np.ndarray], rng: np.random.Generator
+    ) -> np.ndarray:
+        rate = self.config.query_dropout
+        if isinstance(queries, Mapping):
+            dropped = {key: drop_elements(np.asarray(v), rate, rng) for key, v in queries.items()}
+            return self.query_vectors(**dropped)
+        q = drop_elements(np.asarray(queries), rate, rng)
+        norms = np.linalg.norm(q, axis=1, keepdims=True)
+        return np.where(norms > 0, q / np.maximum(norms, 1e-12), 0.0).astype(np.float32)
+
+    def _as_queries(self, queries: np.ndarray | Mapping[str, np.ndarray]) -> np.ndarray:
+        if isinstance(queries, Mapping):
+            unknown = set(queries) - set(QUERY_KEYS)
+            if unknown:
+                raise ValueError(f"query features {sorted(unknown)} are unknown; use {QUERY_KEYS}")
+            return self.query_vectors(**queries)
+        q = np.asarray(queries, np.float32)
+        if q.ndim != 2 or q.shape[1] != self.bank.dim:
+            raise ValueError(f"queries must be (B, {self.bank.dim}) fused vectors, got shape {q.shape}")
+        return q
+
+    def retrieve(
+        self,
+        queries: np.ndarray | Mapping[str, np.ndarray],
+        *,
+        include: Filter | None = None,
+        exclude: Filter | None = None,
+        training: bool = False,
+        rng: np.random.Generator | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Top-``k`` diverse fragments for each query.
+
+        Args:
+            queries: ``(B, dim)`` fused queries, or ``{"instr_vec": (B, 384), "obs_vec": (B, 1280)}`` raw
+                features (any subset), in which case training dropout acts before fusion.
+            include: only fragments matching it.
+            exclude: never fragments matching it (pass the query's own episode in training).
+            training: apply query dropout (needs ``rng`` for reproducibility; default a fresh generator).
+            rng: random generator for the dropout.
+
+        Returns:
+            scores ``(B, k)`` float32 (inner product with the searched query, after dropout in training) and ids ``(B, k)``
+            int64, best first; ``-1`` / ``-inf`` where fewer than ``k`` fragments survive.
+        """
+        if training and self.config.query_dropout > 0:
+            q = self._training_queries(queries, rng if rng is not None else np.random.default_rng())
+        else:
+            q = self._as_queries(queries)
+        k, thr = self.config.k, self.config.diversity_threshold
+        out_s = np.full((len(q), k), EMPTY_SCORE, np.float32)
+        out_i = np.full((len(q), k), -1, np.int64)
+        todo = np.arange(len(q))
+        fetch = k if thr is None else k * self.config.overfetch
+        while len(todo):
+            fetch = min(fetch, max(len(self.bank), 1))
+            scores, ids = self.bank.search(q[todo], fetch, include=include, exclude=exclude)
+            vecs = self.bank.vectors_of(ids)
+            again = []
+            for row, b in enumerate(todo):
+                pos, kept = select_diverse(scores[row], ids[row], vecs[row], k, thr)
+                out_s[b, : len(pos)], out_i[b, : len(pos)] = scores[row, pos], kept
+                exhausted = ids[row, -1] < 0 or fetch >= len(self.bank)
+                if len(pos) < k and not exhausted:
+                    again.append(b)
+            todo, fetch = np.asarray(again, dtype=np.int64), fetch * 4
+        return out_s, out_i

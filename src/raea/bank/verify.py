@@ -1,0 +1,122 @@
+"""Integrity checks of a memory bank directory (``raea bank verify``; paper §3.2's memory bank M).
+
+Every committed file is checked against the checksums the manifest recorded when it was written: the
+manifest's own checksum, each segment file, each segment's vector rows, and the index file; row counts and
+fragment ids must agree across manifest, segments, vectors and index; vectors must be finite unit rows.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from raea.bank import index as vindex
+from raea.bank.manifest import (
+    BankError,
+    read_manifest,
+    sha256_file,
+    sha256_rows,
+    vectors_open,
+    vectors_shape,
+)
+from raea.bank.segments import read_segment
+
+
+def _check_segments(root: Path, m: dict, progress: bool) -> list[str]:
+    problems, expected = [], 0
+    for seg in tqdm(m["segments"], desc="segments", unit="seg", disable=not progress):
+        path = root / seg["file"]
+        if seg["first_id"] != expected:
+            problems.append(
+                f"manifest: segment {seg['file']} starts at id {seg['first_id']}, expected {expected}"
+            )
+        expected = seg["first_id"] + seg["rows"]
+        if not path.is_file():
+            problems.append(f"{path}: missing")
+            continue
+        if sha256_file(path) != seg["sha256"]:
+            problems.append(f"{path}: checksum mismatch (file changed or corrupt)")
+            continue
+        try:
+            t = read_segment(path, columns=["fragment_id"], expect_rows=seg["rows"])
+        except BankError as e:
+            problems.append(str(e))
+            continue
+        ids = t.column("fragment_id").to_numpy()
+        if not np.array_equal(ids, np.arange(seg["first_id"], seg["first_id"] + seg["rows"])):
+            problems.append(
+                f"{path}: fragment ids are not {seg['first_id']}..{seg['first_id'] + seg['rows'] - 1}"
+            )
+    if expected != m["counts"]["fragments"] or expected != m["vectors"]["rows"]:
+        problems.append(
+            f"manifest: segments hold {expected} rows, counts.fragments={m['counts']['fragments']}, "
+            f"vectors.rows={m['vectors']['rows']}"
+        )
+    if sum(m["tasks"].values()) != expected:
+        problems.append(f"manifest: task counts sum to {sum(m['tasks'].values())}, not {expected}")
+    return problems
+
+
+def _check_vectors(root: Path, m: dict) -> list[str]:
+    path = root / m["vectors"]["file"]
+    rows = int(m["vectors"]["rows"])
+    try:
+        (n, dim), _ = vectors_shape(path)
+        vecs = vectors_open(path, rows)
+    except (BankError, OSError) as e:
+        return [f"{path}: {e}"]
+    problems = []
+    if n != rows:
+        problems.append(
+            f"{path}: holds {n} rows, the manifest commits {rows} (an interrupted build? rerun it)"
+        )
+    if dim != m["dim"]:
+        problems.append(f"{path}: dim {dim}, the manifest says {m['dim']}")
+    for seg in m["segments"]:
+        lo, hi = seg["first_id"], seg["first_id"] + seg["rows"]
+        if hi <= rows and sha256_rows(vecs, lo, hi) != seg["vectors_sha256"]:
+            problems.append(f"{path}: rows {lo}..{hi - 1} (segment {seg['file']}) fail their checksum")
+    for lo in range(0, rows, 65_536):
+        block = np.asarray(vecs[lo : lo + 65_536])
+        norms = np.linalg.norm(block, axis=1)
+        if not np.isfinite(block).all() or np.abs(norms - 1).max(initial=0) > 1e-3:
+            problems.append(f"{path}: rows {lo}..{lo + len(block) - 1} hold non-finite or non-unit vectors")
+    return problems
+
+
+def _check_index(root: Path, m: dict) -> list[str]:
+    info = m.get("index")
+    if not info:
+        return [] if m["counts"]["fragments"] == 0 else ["manifest: no index recorded (rerun the build)"]
+    path = root / info["file"]
+    if not path.is_file():
+        return [f"{path}: missing"]
+    if sha256_file(path) != info["sha256"]:
+        return [f"{path}: checksum mismatch (file changed or corrupt)"]
+    try:
+        index = vindex.load_index(path)
+    except RuntimeError as e:
+        return [f"{path}: unreadable ({e})"]
+    problems = []
+    if index.ntotal != info["rows"] or index.d != m["dim"]:
+        problems.append(
+            f"{path}: {index.ntotal} rows of dim {index.d}; manifest says {info['rows']} of {m['dim']}"
+        )
+    if vindex.index_kind(index) != info["kind"]:
+        problems.append(f"{path}: is a {vindex.index_kind(index)} index, manifest says {info['kind']}")
+    return problems
+
+
+def verify_bank(root: str | Path, progress: bool = True) -> list[str]:
+    """All problems found in the bank at ``root`` (empty list = healthy); each names the file."""
+    root = Path(root)
+    try:
+        m = read_manifest(root)
+    except BankError as e:
+        return [str(e)]
+    try:
+        return _check_segments(root, m, progress) + _check_vectors(root, m) + _check_index(root, m)
+    except (KeyError, TypeError) as e:
+        return [f"{root / 'manifest.json'}: malformed field ({e!r})"]
