@@ -1,0 +1,161 @@
+"""Configuration of the RAEA policy generator (paper §3.3).
+
+One frozen dataclass, :class:`RAEAConfig`, holds every size and switch of the generator in
+:mod:`raea.policy.modeling_raea`: the main branch, the retrieved-policy processor, the cross-attention
+fusion (Eq. 1-4), the action head, and the baseline / ablation switches of paper Tables 2-3.
+Values are checked in ``__post_init__``; a bad value raises :class:`ValueError` naming it.
+
+The default size (d_model 64, one layer per stage) is chosen for 2-core CPUs: a training step at batch 32
+with k = 4, L = 16 took 164 ms vs 636 ms for d_model 128 with two layers per stage (one thread, busy
+2-core container; ``benchmarks/bench_train.py sizes``), so a 2000-step run fits in about 10 minutes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from raea.schema import MAX_DIM
+
+CrossAttention = Literal["literal", "standard"]
+Status = Literal["all", "no_proprio", "no_action_proprio"]
+
+CROSS_ATTENTION_CHOICES: tuple[str, ...] = ("literal", "standard")
+STATUS_CHOICES: tuple[str, ...] = ("all", "no_proprio", "no_action_proprio")
+
+
+def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        close = difflib.get_close_matches(str(value), choices, n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}.{hint}")
+
+
+def _positive(name: str, value: int) -> None:
+    if not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+
+
+@dataclass(frozen=True)
+class RAEAConfig:
+    """Sizes and switches of the policy generator.
+
+    Attributes:
+        d_model: width of every token.
+        n_heads: attention heads (main branch, processor and fusion).
+        main_layers: Transformer layers of the main branch before fusion.
+        retrieved_layers: Transformer layers of the retrieved-policy processor.
+        post_layers: Transformer layers of the main branch after fusion.
+        k: retrieved fragments per sample; ``0`` = retrieval off, the plain behaviour-cloning network.
+        fragment_length: L, steps per retrieved fragment (must equal the bank's fragment length).
+        chunk: H, future actions predicted per call (1 = the paper's single action).
+        n_cameras: V, camera views of the main observation.
+        image_tokens: N, image-encoder spatial tokens per camera (h*w of the feature map).
+        obs_dim: image-encoder channel / pooled size (1280 for EfficientNet-Lite0).
+        instr_dim: text-encoder vector size (384 for all-MiniLM-L6-v2).
+        n_readouts: learnable readout tokens that feed the action head.
+        cross_attention: ``"standard"`` = Q from the main branch, K/V from the retrieved tokens;
+            ``"literal"`` = Q from the retrieved tokens, K/V from the main input, as Eq. 1-2 are written
+            (the result flows back into the main branch through a second attention, see the modeling module).
+        sc_rates: r_i, the token down-sampling rate of SC(., r_i) for each head (len == n_heads).
+        dropout: dropout in every Transformer layer.
+        status: which status information of the retrieved fragments is used (paper Table 3):
+            ``"all"``, ``"no_proprio"`` or ``"no_action_proprio"``.
+        use_instruction: feed the current instruction token to the main branch (paper Table 2).
+        use_observation: feed the current image tokens to the main branch (paper Table 2).
+        use_proprio: feed the current proprio token to the main branch.
+    """
+
+    d_model: int = 64
+    n_heads: int = 4
+    main_layers: int = 1
+    retrieved_layers: int = 1
+    post_layers: int = 1
+    k: int = 4
+    fragment_length: int = 8
+    chunk: int = 4
+    n_cameras: int = 2
+    image_tokens: int = 16
+    obs_dim: int = 1280
+    instr_dim: int = 384
+    n_readouts: int = 4
+    cross_attention: CrossAttention = "standard"
+    sc_rates: tuple[int, ...] = (1, 2, 4, 8)
+    dropout: float = 0.1
+    status: Status = "all"
+    use_instruction: bool = True
+    use_observation: bool = True
+    use_proprio: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("d_model", "n_heads", "fragment_length", "chunk", "n_cameras", "image_tokens"):
+            _positive(name, getattr(self, name))
+        for name in ("obs_dim", "instr_dim", "n_readouts", "main_layers"):
+            _positive(name, getattr(self, name))
+        for name in ("retrieved_layers", "post_layers", "k"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+        if self.d_model % self.n_heads:
+            raise ValueError(
+                f"d_model must be divisible by n_heads, got {self.d_model} for d_model and {self.n_heads} for n_heads"
+            )
+        object.__setattr__(self, "sc_rates", tuple(self.sc_rates))
+        if len(self.sc_rates) != self.n_heads:
+            raise ValueError(
+                f"sc_rates needs one down-sampling rate per head: got {len(self.sc_rates)} rates "
+                f"{list(self.sc_rates)} for n_heads={self.n_heads}"
+            )
+        bad = [r for r in self.sc_rates if not isinstance(r, int) or r < 1]
+        if bad:
+            raise ValueError(f"sc_rates must be integers >= 1, got {list(self.sc_rates)} (bad: {bad})")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout!r}")
+        _choice("cross_attention", self.cross_attention, CROSS_ATTENTION_CHOICES)
+        _choice("status", self.status, STATUS_CHOICES)
+        if not (self.use_instruction or self.use_observation or self.use_proprio):
+            raise ValueError(
+                "the main branch needs at least one input: use_instruction, use_observation and use_proprio "
+                "are all False"
+            )
+
+    @property
+    def action_dim(self) -> int:
+        """Padded action size (:data:`raea.schema.MAX_DIM`)."""
+        return MAX_DIM
+
+    @property
+    def retrieval(self) -> bool:
+        """Whether the network has the retrieved-policy processor and fusion (``k > 0``)."""
+        return self.k > 0
+
+    def tokens_per_fragment(self) -> int:
+        """Tokens one retrieved fragment contributes, policy token included."""
+        n = 2 + 1  # instruction, observation, policy token
+        if self.status in ("all", "no_proprio"):
+            n += self.fragment_length  # action tokens
+        if self.status == "all":
+            n += 1 + self.fragment_length  # state token, proprio tokens
+        return n
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (tuples as lists)."""
+        d = dataclasses.asdict(self)
+        d["sc_rates"] = list(self.sc_rates)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> RAEAConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error naming them."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            hints = {u: difflib.get_close_matches(u, sorted(names), n=1) for u in unknown}
+            raise ValueError(f"unknown RAEAConfig field(s) {unknown} (close matches: {hints})")
+        kw = dict(d)
+        if "sc_rates" in kw:
+            kw["sc_rates"] = tuple(kw["sc_rates"])
+        return cls(**kw)

@@ -1,0 +1,439 @@
+"""The RAEA policy generator G (paper §3.3, Eq. 1-4), readable top to bottom.
+
+Batch contract between the data pipeline and the generator (torch tensors; B batch, k retrieved
+fragments (k may be 0), L fragment length, H action-chunk length, V cameras, N image tokens per camera,
+9 = MAX_DIM)::
+
+    main branch
+      "obs_tokens"        (B, V, N, 1280) float32   image-encoder spatial token maps of the current frame per camera
+      "instr_vec"         (B, 384)        float32   text-encoder vector of the current instruction
+      "proprio"           (B, 9)          float32   normalised, padded current proprio
+      "proprio_mask"      (B, 9)          bool
+    retrieved policies (relevance order)
+      "ret_instr_vec"     (B, k, 384)     "ret_obs_vec" (B, k, 1280)
+      "ret_actions"       (B, k, L, 9)    "ret_action_mask" (B, k, 9)
+      "ret_proprio"       (B, k, L, 9)    "ret_proprio_mask" (B, k, 9)
+      "ret_step_mask"     (B, k, L)       "ret_valid" (B, k) bool (slot filled or empty)
+    target
+      "action"            (B, H, 9)       normalised, padded future actions a_t..a_{t+H-1}
+      "action_mask"       (B, 9) bool     valid action dims
+      "action_step_mask"  (B, H) bool     valid steps (episode end)
+
+With ``config.k == 0`` the ``ret_*`` keys are ignored (they may be absent); the network is then exactly the
+plain behaviour-cloning generator: no retrieved-policy processor, no fusion.
+
+Architecture:
+
+* **Main branch**: instruction token (LayerNorm + linear of the text vector), V*N image tokens (LayerNorm +
+  linear of each spatial token, plus a camera embedding), a proprio token (MLP over the masked 9-dim
+  proprio and its mask), ``n_readouts`` learnable readout tokens, absolute position embeddings, and
+  ``main_layers`` pre-norm Transformer blocks.
+* **Retrieved-policy processor**: per fragment ``[instr, obs, a_1..a_L, state, p_1..p_L, policy]`` (action
+  and proprio tokens from MLPs over masked 9-dim vectors and their masks; ``state`` and ``policy`` are
+  learnable tokens), fragments concatenated in relevance order, absolute position embeddings, a key
+  padding mask for invalid steps and empty slots (policy tokens always count as valid so that no query
+  row is ever fully masked), ``retrieved_layers`` Transformer blocks.
+* **Fusion** (Eq. 1-4): :class:`ShuntedCrossAttention`: per head i, the key/value tokens are aggregated
+  by ``SC(., r_i)`` (windows of r_i consecutive tokens merged by a linear layer, i.e. linear
+  down-sampling of the token axis by rate r_i, different per head), ``V_i = V_i + P(V_i)`` with P a
+  depth-wise 1-D convolution along the tokens, and ``h_i = softmax(Q_i K_i^T / sqrt(d_h)) V_i``
+  (Eq. 4's bracket read as usual).
+  ``"standard"``: Q from the main branch, K/V from the retrieved tokens.
+  ``"literal"``: Q from the retrieved tokens, K/V from the main input (Eq. 1-2 as written); the attended
+  retrieved tokens then flow back into the main branch through a plain multi-head cross-attention in
+  which every main token (readouts included) attends to them.
+* **Action head**: an MLP over the concatenated readout tokens (after ``post_layers`` more blocks)
+  predicting H x 9 normalised actions. Loss: MSE over valid dims and valid steps only.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from raea.policy.configuration_raea import RAEAConfig
+from raea.schema import MAX_DIM
+
+MAIN_KEYS = ("obs_tokens", "instr_vec", "proprio", "proprio_mask")
+RETRIEVED_KEYS = (
+    "ret_instr_vec",
+    "ret_obs_vec",
+    "ret_actions",
+    "ret_action_mask",
+    "ret_proprio",
+    "ret_proprio_mask",
+    "ret_step_mask",
+    "ret_valid",
+)
+TARGET_KEYS = ("action", "action_mask", "action_step_mask")
+
+
+# ----------------------------------------------------------------------------------------------------
+# building blocks
+
+
+class MLP(nn.Module):
+    """Two-layer GELU MLP."""
+
+    def __init__(self, d_in: int, d_hidden: int, d_out: int, dropout: float = 0.0) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(d_in, d_hidden)
+        self.fc2 = nn.Linear(d_hidden, d_out)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.drop(self.fc2(F.gelu(self.fc1(x))))
+
+
+class MaskedVectorEncoder(nn.Module):
+    """Action / proprio encoder: MLP over ``[x * mask, mask]`` so padded dims can never leak in."""
+
+    def __init__(self, d_model: int) -> None:
+        super().__init__()
+        self.mlp = MLP(2 * MAX_DIM, d_model, d_model)
+
+    def forward(self, x: Tensor, mask: Tensor) -> Tensor:
+        # x (..., 9), mask broadcastable to (..., 9) bool
+        mask = mask.expand_as(x)
+        x = torch.where(mask, x, torch.zeros_like(x))
+        return self.mlp(torch.cat([x, mask.to(x.dtype)], dim=-1))  # (..., d)
+
+
+class FeatureProjection(nn.Module):
+    """LayerNorm + linear from a frozen encoder's feature size to ``d_model``."""
+
+    def __init__(self, d_in: int, d_model: int) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(d_in)
+        self.proj = nn.Linear(d_in, d_model)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.proj(self.norm(x))
+
+
+class SelfAttention(nn.Module):
+    """Multi-head self-attention with a key padding mask (True = valid key)."""
+
+    def __init__(self, d_model: int, n_heads: int, dropout: float) -> None:
+        super().__init__()
+        self.n_heads, self.dropout = n_heads, dropout
+        self.qkv = nn.Linear(d_model, 3 * d_model)
+        self.out = nn.Linear(d_model, d_model)
+
+    def forward(self, x: Tensor, key_mask: Tensor | None = None) -> Tensor:
+        B, T, C = x.shape
+        q, k, v = self.qkv(x).split(C, dim=2)
+        q, k, v = (
+            t.view(B, T, self.n_heads, C // self.n_heads).transpose(1, 2) for t in (q, k, v)
+        )  # (B, h, T, dh)
+        mask = None if key_mask is None else key_mask[:, None, None, :]  # (B, 1, 1, T)
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0
+        )
+        return self.out(y.transpose(1, 2).reshape(B, T, C))  # (B, T, C)
+
+
+class CrossAttention(nn.Module):
+    """Plain multi-head cross-attention, queries ``x`` attend to ``kv`` (key mask True = valid)."""
+
+    def __init__(self, d_model: int, n_heads: int, dropout: float) -> None:
+        super().__init__()
+        self.n_heads, self.dropout = n_heads, dropout
+        self.q = nn.Linear(d_model, d_model)
+        self.kv = nn.Linear(d_model, 2 * d_model)
+        self.out = nn.Linear(d_model, d_model)
+
+    def forward(self, x: Tensor, kv: Tensor, key_mask: Tensor) -> Tensor:
+        B, Tq, C = x.shape
+        Tk, h = kv.shape[1], self.n_heads
+        q = self.q(x).view(B, Tq, h, C // h).transpose(1, 2)  # (B, h, Tq, dh)
+        k, v = (
+            t.view(B, Tk, h, C // h).transpose(1, 2) for t in self.kv(kv).split(C, dim=2)
+        )  # (B, h, Tk, dh)
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=key_mask[:, None, None, :], dropout_p=self.dropout if self.training else 0.0
+        )
+        return self.out(y.transpose(1, 2).reshape(B, Tq, C))
+
+
+class Block(nn.Module):
+    """Pre-norm Transformer block: self-attention then MLP."""
+
+    def __init__(self, d_model: int, n_heads: int, dropout: float) -> None:
+        super().__init__()
+        self.ln1, self.ln2 = nn.LayerNorm(d_model), nn.LayerNorm(d_model)
+        self.attn = SelfAttention(d_model, n_heads, dropout)
+        self.mlp = MLP(d_model, 4 * d_model, d_model, dropout)
+
+    def forward(self, x: Tensor, key_mask: Tensor | None = None) -> Tensor:
+        x = x + self.attn(self.ln1(x), key_mask)
+        return x + self.mlp(self.ln2(x))
+
+
+# ----------------------------------------------------------------------------------------------------
+# fusion: SC(., r_i), P, and the shunted cross-attention of Eq. 1-4
+
+
+class TokenAggregation(nn.Module):
+    """SC(F, r): merges windows of ``r`` consecutive tokens with a linear layer (token axis / r).
+
+    Invalid tokens are zeroed before merging; a merged token is valid iff any token of its window is.
+    """
+
+    def __init__(self, d_model: int, rate: int) -> None:
+        super().__init__()
+        self.rate = rate
+        self.merge = nn.Linear(rate * d_model, d_model) if rate > 1 else nn.Identity()
+        self.norm = nn.LayerNorm(d_model)
+
+    def forward(self, x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+        B, T, C = x.shape
+        r = self.rate
+        x = torch.where(mask[..., None], x, torch.zeros_like(x))
+        pad = (-T) % r
+        if pad:
+            x = F.pad(x, (0, 0, 0, pad))
+            mask = F.pad(mask, (0, pad), value=False)
+        x = self.merge(x.reshape(B, (T + pad) // r, r * C))  # (B, ceil(T/r), C)
+        mask = mask.view(B, (T + pad) // r, r).any(dim=2)  # (B, ceil(T/r))
+        return self.norm(x), mask
+
+
+class ShuntedCrossAttention(nn.Module):
+    """Eq. 1-4: Q_i = F_q W_i^Q; K_i, V_i = SC(F_kv, r_i) W_i^{K,V}; V_i += P(V_i); softmax(Q K^T/sqrt(d_h)) V."""
+
+    def __init__(self, d_model: int, n_heads: int, rates: tuple[int, ...], dropout: float) -> None:
+        super().__init__()
+        assert len(rates) == n_heads, "config validation guarantees one rate per head"
+        self.n_heads, self.d_head, self.dropout = n_heads, d_model // n_heads, dropout
+        self.q = nn.Linear(d_model, d_model)
+        self.sc = nn.ModuleList(TokenAggregation(d_model, r) for r in rates)
+        self.k = nn.ModuleList(nn.Linear(d_model, self.d_head) for _ in rates)
+        self.v = nn.ModuleList(nn.Linear(d_model, self.d_head) for _ in rates)
+        self.p = nn.ModuleList(
+            nn.Conv1d(self.d_head, self.d_head, kernel_size=3, padding=1, groups=self.d_head) for _ in rates
+        )
+        self.out = nn.Linear(d_model, d_model)
+
+    def forward(self, x_q: Tensor, x_kv: Tensor, kv_mask: Tensor) -> Tensor:
+        B, Tq, C = x_q.shape
+        q = self.q(x_q).view(B, Tq, self.n_heads, self.d_head).transpose(1, 2)  # (B, h, Tq, dh)
+        heads = []
+        for i in range(self.n_heads):
+            agg, m = self.sc[i](x_kv, kv_mask)  # (B, Ti, C), (B, Ti)
+            k_i = self.k[i](agg)  # (B, Ti, dh)
+            v_i = torch.where(m[..., None], self.v[i](agg), torch.zeros_like(k_i))
+            v_i = v_i + self.p[i](v_i.transpose(1, 2)).transpose(1, 2)  # Eq. 3: V = V + P(V)
+            y = F.scaled_dot_product_attention(
+                q[:, i : i + 1],
+                k_i[:, None],
+                v_i[:, None],
+                attn_mask=m[:, None, None, :],
+                dropout_p=self.dropout if self.training else 0.0,
+            )  # (B, 1, Tq, dh)
+            heads.append(y)
+        return self.out(torch.cat(heads, dim=1).transpose(1, 2).reshape(B, Tq, C))
+
+
+class Fusion(nn.Module):
+    """Brings the processed retrieved tokens into the main branch ("standard" or "literal" reading)."""
+
+    def __init__(self, config: RAEAConfig) -> None:
+        super().__init__()
+        d, h, p = config.d_model, config.n_heads, config.dropout
+        self.reading = config.cross_attention
+        self.ln_q, self.ln_kv, self.ln_mlp = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        self.attn = ShuntedCrossAttention(d, h, config.sc_rates, p)
+        self.mlp = MLP(d, 4 * d, d, p)
+        if self.reading == "literal":  # the way back: main tokens attend to the attended retrieved tokens
+            self.ln_back_q, self.ln_back_kv, self.ln_back_mlp = (
+                nn.LayerNorm(d),
+                nn.LayerNorm(d),
+                nn.LayerNorm(d),
+            )
+            self.back = CrossAttention(d, h, p)
+            self.back_mlp = MLP(d, 4 * d, d, p)
+
+    def forward(self, x: Tensor, r: Tensor, r_mask: Tensor) -> Tensor:
+        # x (B, Tm, d) main tokens; r (B, Tr, d) retrieved tokens; r_mask (B, Tr) valid
+        if self.reading == "standard":
+            x = x + self.attn(self.ln_q(x), self.ln_kv(r), r_mask)
+            return x + self.mlp(self.ln_mlp(x))
+        main_mask = torch.ones(x.shape[:2], dtype=torch.bool, device=x.device)
+        h = r + self.attn(self.ln_q(r), self.ln_kv(x), main_mask)  # Eq. 1-2: Q from retrieved, K/V from main
+        h = h + self.mlp(self.ln_mlp(h))
+        x = x + self.back(self.ln_back_q(x), self.ln_back_kv(h), r_mask)
+        return x + self.back_mlp(self.ln_back_mlp(x))
+
+
+# ----------------------------------------------------------------------------------------------------
+# the generator
+
+
+class RAEAGenerator(nn.Module):
+    """Policy generator G: ``forward(batch) -> (loss, info)``, ``predict(batch) -> (B, H, 9)``."""
+
+    def __init__(self, config: RAEAConfig) -> None:
+        super().__init__()
+        self.config = c = config
+        d = c.d_model
+        # main branch
+        self.instr_proj = FeatureProjection(c.instr_dim, d)
+        self.obs_proj = FeatureProjection(c.obs_dim, d)
+        self.camera_emb = nn.Parameter(torch.zeros(c.n_cameras, 1, d))
+        self.proprio_enc = MaskedVectorEncoder(d)
+        self.readouts = nn.Parameter(torch.randn(c.n_readouts, d) * 0.02)
+        self.main_pos = nn.Parameter(torch.randn(self.main_tokens(), d) * 0.02)
+        self.main_blocks = nn.ModuleList(Block(d, c.n_heads, c.dropout) for _ in range(c.main_layers))
+        # retrieved-policy processor and fusion (absent when k == 0: plain behaviour cloning)
+        if c.retrieval:
+            self.ret_instr_proj = FeatureProjection(c.instr_dim, d)
+            self.ret_obs_proj = FeatureProjection(c.obs_dim, d)
+            self.action_enc = MaskedVectorEncoder(d)
+            self.ret_proprio_enc = MaskedVectorEncoder(d)
+            self.state_token = nn.Parameter(torch.randn(d) * 0.02)
+            self.policy_token = nn.Parameter(torch.randn(d) * 0.02)
+            self.ret_pos = nn.Parameter(torch.randn(c.k * c.tokens_per_fragment(), d) * 0.02)
+            self.ret_blocks = nn.ModuleList(Block(d, c.n_heads, c.dropout) for _ in range(c.retrieved_layers))
+            self.fusion = Fusion(c)
+        self.post_blocks = nn.ModuleList(Block(d, c.n_heads, c.dropout) for _ in range(c.post_layers))
+        # action head
+        self.head_norm = nn.LayerNorm(c.n_readouts * d)
+        self.head = MLP(c.n_readouts * d, 2 * d, c.chunk * MAX_DIM)
+
+    def main_tokens(self) -> int:
+        """Number of main-branch tokens for this configuration."""
+        c = self.config
+        return (
+            c.use_instruction
+            + c.use_observation * c.n_cameras * c.image_tokens
+            + c.use_proprio
+            + c.n_readouts
+        )
+
+    def encode_main(self, batch: dict[str, Tensor]) -> Tensor:
+        """Main-branch tokens ``(B, Tm, d)`` with position embeddings, readouts last."""
+        c = self.config
+        B = batch["proprio"].shape[0]
+        parts = []
+        if c.use_instruction:
+            parts.append(self.instr_proj(batch["instr_vec"])[:, None])  # (B, 1, d)
+        if c.use_observation:
+            obs = self.obs_proj(batch["obs_tokens"]) + self.camera_emb  # (B, V, N, d)
+            parts.append(obs.flatten(1, 2))  # (B, V*N, d)
+        if c.use_proprio:
+            parts.append(self.proprio_enc(batch["proprio"], batch["proprio_mask"])[:, None])  # (B, 1, d)
+        parts.append(self.readouts.expand(B, -1, -1))  # (B, R, d)
+        return torch.cat(parts, dim=1) + self.main_pos  # (B, Tm, d)
+
+    def encode_retrieved(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """Retrieved-policy tokens ``(B, k*Tf, d)`` and their validity mask ``(B, k*Tf)``."""
+        c = self.config
+        valid = batch["ret_valid"].bool()  # (B, k)
+        B, k = valid.shape
+        L, d = c.fragment_length, c.d_model
+        step = batch["ret_step_mask"].bool() & valid[..., None]  # (B, k, L)
+        zero = torch.zeros((), dtype=batch["ret_instr_vec"].dtype)
+        instr = self.ret_instr_proj(torch.where(valid[..., None], batch["ret_instr_vec"], zero))  # (B, k, d)
+        obs = self.ret_obs_proj(torch.where(valid[..., None], batch["ret_obs_vec"], zero))  # (B, k, d)
+        toks, masks = [instr[:, :, None], obs[:, :, None]], [valid[..., None], valid[..., None]]
+        if c.status in ("all", "no_proprio"):
+            amask = batch["ret_action_mask"].bool()[:, :, None, :] & step[..., None]  # (B, k, L, 9)
+            toks.append(self.action_enc(batch["ret_actions"], amask))  # (B, k, L, d)
+            masks.append(step)
+        if c.status == "all":
+            toks.append(self.state_token.expand(B, k, 1, d))
+            masks.append(valid[..., None])
+            pmask = batch["ret_proprio_mask"].bool()[:, :, None, :] & step[..., None]
+            toks.append(self.ret_proprio_enc(batch["ret_proprio"], pmask))  # (B, k, L, d)
+            masks.append(step)
+        toks.append(self.policy_token.expand(B, k, 1, d))
+        masks.append(torch.ones(B, k, 1, dtype=torch.bool))  # policy tokens: always valid keys
+        r = torch.cat(toks, dim=2).reshape(B, k * c.tokens_per_fragment(), d) + self.ret_pos  # (B, k*Tf, d)
+        mask = torch.cat(masks, dim=2).reshape(B, -1)  # (B, k*Tf)
+        assert L >= 1 and mask.shape[1] == r.shape[1]
+        return r, mask
+
+    def predict(self, batch: dict[str, Tensor]) -> Tensor:
+        """Normalised padded action chunk ``(B, H, 9)``."""
+        c = self.config
+        check_batch(batch, c, with_target=False)
+        x = self.encode_main(batch)
+        for blk in self.main_blocks:
+            x = blk(x)
+        if c.retrieval:
+            r, r_mask = self.encode_retrieved(batch)
+            for blk in self.ret_blocks:
+                r = blk(r, r_mask)
+            x = self.fusion(x, r, r_mask)
+        for blk in self.post_blocks:
+            x = blk(x)
+        readouts = x[:, -c.n_readouts :].flatten(1)  # (B, R*d)
+        return self.head(self.head_norm(readouts)).view(-1, c.chunk, MAX_DIM)  # (B, H, 9)
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        """Behaviour-cloning loss (masked MSE) and an info dict."""
+        check_batch(batch, self.config, with_target=True)
+        pred = self.predict(batch)
+        loss, n = masked_mse(pred, batch["action"], batch["action_mask"], batch["action_step_mask"])
+        return loss, {"loss": float(loss.detach()), "valid_elements": float(n)}
+
+
+def masked_mse(pred: Tensor, target: Tensor, dim_mask: Tensor, step_mask: Tensor) -> tuple[Tensor, Tensor]:
+    """MSE over valid dims and steps only; padded entries (even NaN/inf ones) cannot change it.
+
+    Args:
+        pred: ``(B, H, 9)``. target: ``(B, H, 9)``. dim_mask: ``(B, 9)`` bool. step_mask: ``(B, H)`` bool.
+
+    Returns:
+        (loss, number of valid elements).
+    """
+    mask = dim_mask.bool()[:, None, :] & step_mask.bool()[:, :, None]  # (B, H, 9)
+    err = torch.where(mask, pred - torch.where(mask, target, pred.detach()), torch.zeros_like(pred))
+    n = mask.sum()
+    return err.pow(2).sum() / n.clamp(min=1), n
+
+
+def check_batch(batch: dict[str, Tensor], config: RAEAConfig, *, with_target: bool) -> None:
+    """Raises ``ValueError`` naming the key and shape when a batch breaks the contract."""
+    keys = (
+        list(MAIN_KEYS)
+        + (list(RETRIEVED_KEYS) if config.retrieval else [])
+        + (list(TARGET_KEYS) if with_target else [])
+    )
+    unused = {"instr_vec": not config.use_instruction, "obs_tokens": not config.use_observation}
+    keys = [key for key in keys if not unused.get(key, False)]
+    missing = [key for key in keys if key not in batch]
+    if missing:
+        raise ValueError(f"batch is missing key(s) {missing}; it has {sorted(batch)}")
+    B = batch["proprio"].shape[0]
+    V, N, L, k, H = config.n_cameras, config.image_tokens, config.fragment_length, config.k, config.chunk
+    expected = {
+        "obs_tokens": (B, V, N, config.obs_dim),
+        "instr_vec": (B, config.instr_dim),
+        "proprio": (B, MAX_DIM),
+        "proprio_mask": (B, MAX_DIM),
+        "ret_instr_vec": (B, k, config.instr_dim),
+        "ret_obs_vec": (B, k, config.obs_dim),
+        "ret_actions": (B, k, L, MAX_DIM),
+        "ret_action_mask": (B, k, MAX_DIM),
+        "ret_proprio": (B, k, L, MAX_DIM),
+        "ret_proprio_mask": (B, k, MAX_DIM),
+        "ret_step_mask": (B, k, L),
+        "ret_valid": (B, k),
+        "action": (B, H, MAX_DIM),
+        "action_mask": (B, MAX_DIM),
+        "action_step_mask": (B, H),
+    }
+    for key in keys:
+        if tuple(batch[key].shape) != expected[key]:
+            raise ValueError(
+                f"batch[{key!r}] has shape {tuple(batch[key].shape)}, expected {expected[key]} "
+                f"(B={B}, V={V}, N={N}, k={k}, L={L}, H={H} from the config)"
+            )
+
+
+def param_count(model: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)

@@ -1,0 +1,308 @@
+"""Behaviour-cloning trainer for the policy generator (paper §4: AdamW, MSE, linear decay with warm-up).
+
+The optimiser settings come from a named preset (:data:`PRESETS`): ``"paper"`` is the paper's (AdamW lr
+3e-5, weight decay 1e-6, linear decay with 2% warm-up, grad-clip 1.0); ``"cpu"`` (the default) is the same
+recipe with lr 1e-3, which trains the small CPU-sized generator far faster in a short budget (measured by
+``benchmarks/bench_train.py presets``; numbers in the module's report / BENCHMARKS.md).
+
+Training is seeded and resumable bit-exactly: batches are a pure function of ``(seed, step)`` (see
+:class:`BatchSource`), and a checkpoint holds model, optimiser, scheduler, RNG states and step. Checkpoints
+are folders ``RUN/checkpoints/step-XXXXXXXX/`` written to a temporary folder and renamed into place, with
+``RUN/checkpoints/latest`` naming the newest one.
+"""
+
+from __future__ import annotations
+
+import difflib
+import os
+import random
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import Tensor, nn
+from tqdm.auto import tqdm
+
+CHECKPOINTS = "checkpoints"
+MODEL_FILE = "model.safetensors"
+STATE_FILE = "training_state.pt"
+
+
+@dataclass(frozen=True)
+class OptimPreset:
+    """AdamW + linear decay with warm-up + gradient clipping."""
+
+    lr: float
+    weight_decay: float
+    warmup_frac: float
+    grad_clip: float
+
+
+PRESETS: dict[str, OptimPreset] = {
+    "paper": OptimPreset(lr=3e-5, weight_decay=1e-6, warmup_frac=0.02, grad_clip=1.0),
+    "cpu": OptimPreset(lr=1e-3, weight_decay=1e-6, warmup_frac=0.02, grad_clip=1.0),
+}
+
+
+def get_preset(name: str) -> OptimPreset:
+    """The preset called ``name``; an unknown name is a ``ValueError`` with a close match."""
+    if name not in PRESETS:
+        close = difflib.get_close_matches(name, list(PRESETS), n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise ValueError(f"unknown optimiser preset {name!r}; choose from {list(PRESETS)}.{hint}")
+    return PRESETS[name]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Length, batch, optimiser preset and bookkeeping of one training run.
+
+    Attributes:
+        preset: optimiser preset name (``"cpu"`` or ``"paper"``).
+        steps: optimiser steps in total.
+        batch_size: samples per step.
+        lr: overrides the preset's learning rate when set.
+        seed: seeds batches, retrieval dropout and model dropout.
+        checkpoint_every: steps between checkpoints (the last step is always checkpointed).
+        keep_checkpoints: newest checkpoints kept on disk.
+        log_every: steps between TensorBoard scalars.
+        threads: torch intra-op threads.
+        progress: show a tqdm bar.
+    """
+
+    preset: str = "cpu"
+    steps: int = 2000
+    batch_size: int = 32
+    lr: float | None = None
+    seed: int = 0
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 2
+    log_every: int = 10
+    threads: int = 2
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        get_preset(self.preset)
+        for name in ("steps", "batch_size", "checkpoint_every", "keep_checkpoints", "log_every", "threads"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"TrainConfig.{name} must be an integer >= 1, got {value!r}")
+        if self.lr is not None and not self.lr > 0:
+            raise ValueError(f"TrainConfig.lr must be > 0, got {self.lr!r}")
+
+    @property
+    def optim(self) -> OptimPreset:
+        p = get_preset(self.preset)
+        return p if self.lr is None else OptimPreset(self.lr, p.weight_decay, p.warmup_frac, p.grad_clip)
+
+
+class BatchSource(Protocol):
+    """Anything that yields training batches as a pure function of the step (so resume is exact)."""
+
+    def batch(self, step: int, batch_size: int) -> dict[str, Tensor]: ...
+
+
+class TrainableModel(Protocol):
+    """What the trainer needs from a model: ``forward(batch) -> (loss, info)`` and parameters."""
+
+    def __call__(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]: ...
+    def parameters(self): ...  # noqa: ANN201
+
+
+def linear_warmup_decay(total_steps: int, warmup_frac: float) -> Callable[[int], float]:
+    """LR multiplier: linear warm-up over ``warmup_frac`` of the steps, then linear decay to 0."""
+    warmup = max(1, round(warmup_frac * total_steps))
+
+    def factor(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        return max(0.0, (total_steps - step) / max(1, total_steps - warmup))
+
+    return factor
+
+
+def make_optimizer(model: nn.Module, optim: OptimPreset) -> torch.optim.AdamW:
+    """AdamW; no weight decay on biases, norms and embeddings/tokens (1-D parameters)."""
+    decay = [p for p in model.parameters() if p.requires_grad and p.ndim >= 2]
+    no_decay = [p for p in model.parameters() if p.requires_grad and p.ndim < 2]
+    groups = [
+        {"params": decay, "weight_decay": optim.weight_decay},
+        {"params": no_decay, "weight_decay": 0.0},
+    ]
+    return torch.optim.AdamW(groups, lr=optim.lr)
+
+
+class Trainer:
+    """Runs behaviour cloning of ``model`` on ``source``, with checkpoints in ``run_dir``."""
+
+    def __init__(
+        self,
+        model: nn.Module,
+        source: BatchSource,
+        config: TrainConfig,
+        run_dir: str | Path,
+        *,
+        write_extra: Callable[[Path], None] | None = None,
+        tensorboard: bool = True,
+    ) -> None:
+        """Args:
+        model: the generator (``forward(batch) -> (loss, info)``).
+        source: the batches.
+        config: run settings.
+        run_dir: checkpoints and TensorBoard logs go here; an existing checkpoint is resumed.
+        write_extra: called with each checkpoint folder to add files (config.json, stats) to it.
+        tensorboard: write TensorBoard scalars to ``run_dir/tb``.
+        """
+        self.model, self.source, self.config = model, source, config
+        self.run_dir = Path(run_dir)
+        self.write_extra = write_extra
+        self.tensorboard = tensorboard
+        torch.set_num_threads(config.threads)
+        optim = config.optim
+        self.optimizer = make_optimizer(model, optim)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, linear_warmup_decay(config.steps, optim.warmup_frac)
+        )
+        self.step = 0
+        self.history: list[float] = []
+        latest = latest_checkpoint(self.run_dir)
+        if latest is not None:
+            self.load_checkpoint(latest)
+        else:
+            seed_everything(config.seed)
+
+    def train(self, until: int | None = None) -> dict[str, float]:
+        """Trains from the current step to ``until`` (default ``config.steps``); returns a summary."""
+        c = self.config
+        stop = c.steps if until is None else min(until, c.steps)
+        writer = self._writer()
+        self.model.train()
+        bar = tqdm(total=stop, initial=self.step, desc="train", disable=not c.progress, dynamic_ncols=True)
+        t0, n0, loss_ema = time.perf_counter(), self.step, float("nan")
+        try:
+            while self.step < stop:
+                info = self._one_step()
+                loss_ema = info["loss"] if np.isnan(loss_ema) else 0.9 * loss_ema + 0.1 * info["loss"]
+                rate = (self.step - n0) * c.batch_size / max(time.perf_counter() - t0, 1e-9)
+                bar.update(1)
+                bar.set_postfix(loss=f"{loss_ema:.4f}", samples_s=f"{rate:.0f}")
+                if writer is not None and (self.step % c.log_every == 0 or self.step == stop):
+                    for key, value in {**info, "samples_per_s": rate}.items():
+                        writer.add_scalar(f"train/{key}", value, self.step)
+                if self.step % c.checkpoint_every == 0 or self.step == c.steps:
+                    self.save_checkpoint()
+        finally:
+            bar.close()
+            if writer is not None:
+                writer.close()
+        elapsed = time.perf_counter() - t0
+        return {
+            "step": float(self.step),
+            "loss_ema": loss_ema,
+            "seconds": elapsed,
+            "samples_per_s": (self.step - n0) * c.batch_size / max(elapsed, 1e-9),
+        }
+
+    def _one_step(self) -> dict[str, float]:
+        batch = self.source.batch(self.step, self.config.batch_size)
+        loss, info = self.model(batch)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"loss is {float(loss)} at step {self.step}; check the data and the lr")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.optim.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.step += 1
+        self.history.append(float(loss.detach()))
+        return {**info, "grad_norm": float(grad_norm), "lr": float(self.scheduler.get_last_lr()[0])}
+
+    def _writer(self):  # noqa: ANN202 - SummaryWriter is imported lazily
+        if not self.tensorboard:
+            return None
+        from torch.utils.tensorboard import SummaryWriter
+
+        return SummaryWriter(str(self.run_dir / "tb"), purge_step=self.step)
+
+    # ------------------------------------------------------------------------------------------------
+    # checkpoints
+
+    def save_checkpoint(self) -> Path:
+        """Writes ``run_dir/checkpoints/step-XXXXXXXX`` atomically and points ``latest`` at it."""
+        root = self.run_dir / CHECKPOINTS
+        root.mkdir(parents=True, exist_ok=True)
+        final = root / f"step-{self.step:08d}"
+        tmp = Path(tempfile.mkdtemp(dir=root, prefix=".tmp-"))
+        try:
+            save_file({k: v.contiguous() for k, v in self.model.state_dict().items()}, str(tmp / MODEL_FILE))
+            state = {
+                "step": self.step,
+                "optimizer": self.optimizer.state_dict(),
+                "scheduler": self.scheduler.state_dict(),
+                "torch_rng": torch.get_rng_state(),
+                "numpy_rng": np.random.get_state(legacy=False),
+                "python_rng": random.getstate(),
+                "history": self.history,
+            }
+            torch.save(state, tmp / STATE_FILE)
+            if self.write_extra is not None:
+                self.write_extra(tmp)
+            if final.exists():
+                shutil.rmtree(final)
+            os.replace(tmp, final)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        _write_text_atomic(root / "latest", final.name)
+        self._prune(root)
+        return final
+
+    def load_checkpoint(self, folder: Path) -> None:
+        """Restores model, optimiser, scheduler, RNG states and step from a checkpoint folder."""
+        self.model.load_state_dict(load_file(str(folder / MODEL_FILE)))
+        state = torch.load(folder / STATE_FILE, weights_only=False)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["torch_rng"])
+        np.random.set_state(state["numpy_rng"])
+        random.setstate(state["python_rng"])
+        self.step = int(state["step"])
+        self.history = list(state["history"])
+
+    def _prune(self, root: Path) -> None:
+        folders = sorted(p for p in root.glob("step-*") if p.is_dir())
+        for old in folders[: -self.config.keep_checkpoints]:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    """The newest complete checkpoint folder of ``run_dir``, or ``None``."""
+    root = Path(run_dir) / CHECKPOINTS
+    pointer = root / "latest"
+    if pointer.is_file():
+        folder = root / pointer.read_text().strip()
+        if (folder / STATE_FILE).is_file():
+            return folder
+    folders = sorted(p for p in root.glob("step-*") if (p / STATE_FILE).is_file())
+    return folders[-1] if folders else None
+
+
+def seed_everything(seed: int) -> None:
+    """Seeds python, numpy and torch."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)

@@ -1,0 +1,118 @@
+"""The generator: both cross-attention readings, k = 0 = plain BC, padding invariance, save/load."""
+
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from raea.policy.modeling_raea import RAEAGenerator, masked_mse
+from raea.train.data import SyntheticCopyTask, tiny_config
+
+
+def _batch(cfg, seed=0, B=6):
+    return SyntheticCopyTask(cfg, seed=seed).batch(0, B)
+
+
+@pytest.mark.parametrize("reading", ["standard", "literal"])
+@pytest.mark.parametrize("status", ["all", "no_proprio", "no_action_proprio"])
+def test_readings_and_ablations_run_and_backprop(reading: str, status: str) -> None:
+    cfg = tiny_config(cross_attention=reading, status=status)
+    torch.manual_seed(0)
+    model = RAEAGenerator(cfg)
+    batch = _batch(cfg)
+    assert model.predict(batch).shape == (6, cfg.chunk, 9)
+    loss, info = model(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and info["loss"] == pytest.approx(float(loss.detach()))
+    grad = (
+        model.action_enc.mlp.fc1.weight.grad
+        if status != "no_action_proprio"
+        else model.ret_obs_proj.proj.weight.grad
+    )
+    assert grad is not None and grad.abs().sum() > 0
+
+
+def test_main_branch_modality_switches() -> None:
+    for kw in ({"use_instruction": False}, {"use_observation": False}, {"use_proprio": False}):
+        cfg = tiny_config(**kw)
+        batch = _batch(cfg)
+        if not cfg.use_observation:
+            del batch["obs_tokens"]
+        assert RAEAGenerator(cfg).predict(batch).shape == (6, cfg.chunk, 9)
+
+
+def test_k0_is_plain_bc_and_ignores_retrieval() -> None:
+    cfg = tiny_config(k=0)
+    model = RAEAGenerator(cfg).eval()
+    names = [n for n, _ in model.named_parameters()]
+    assert not any(
+        n.startswith(("ret_", "fusion", "action_enc", "state_token", "policy_token")) for n in names
+    )
+    batch = _batch(cfg)
+    out = model.predict(batch)
+    stripped = {k: v for k, v in batch.items() if not k.startswith("ret_")}
+    assert torch.equal(model.predict(stripped), out)
+
+
+@pytest.mark.parametrize("reading", ["standard", "literal"])
+def test_padding_never_changes_the_loss(reading: str) -> None:
+    cfg = tiny_config(cross_attention=reading)
+    torch.manual_seed(0)
+    model = RAEAGenerator(cfg).eval()
+    batch = _batch(cfg)
+    batch["ret_step_mask"][:, 1, -1] = False  # an invalid step in slot 1
+    batch["action_step_mask"][:, -1] = False  # episode end inside the chunk
+    with torch.no_grad():
+        ref, _ = model(batch)
+    garbage = {k: v.clone() for k, v in batch.items()}
+    pad = ~batch["action_mask"]  # (B, 9) padded dims
+    garbage["action"][pad[:, None, :].expand_as(garbage["action"])] = float("nan")
+    garbage["action"][:, -1] = 1e6  # invalid step
+    garbage["proprio"][pad] = 123.0
+    rpad = ~batch["ret_action_mask"]  # (B, k, 9)
+    garbage["ret_actions"][rpad[:, :, None, :].expand_as(garbage["ret_actions"])] = -77.0
+    garbage["ret_proprio"][rpad[:, :, None, :].expand_as(garbage["ret_proprio"])] = float("inf")
+    garbage["ret_actions"][:, 1, -1] = 55.0  # the invalid step
+    empty = ~batch["ret_valid"]
+    for key in ("ret_instr_vec", "ret_obs_vec", "ret_actions", "ret_proprio"):
+        garbage[key][empty] = 9.0  # empty slots
+    with torch.no_grad():
+        got, _ = model(garbage)
+    assert torch.isfinite(got)
+    assert torch.equal(got, ref)
+    garbage["ret_actions"][:, 0, 0, 0] += 1.0  # a valid entry does change it (the test can fail)
+    with torch.no_grad():
+        assert not torch.equal(model(garbage)[0], ref)
+
+
+def test_masked_mse_known_answer() -> None:
+    pred = torch.zeros(1, 2, 9)
+    target = torch.full((1, 2, 9), float("nan"))
+    target[0, 0, :2] = torch.tensor([1.0, 3.0])
+    dims = torch.zeros(1, 9, dtype=torch.bool)
+    dims[0, :2] = True
+    steps = torch.tensor([[True, False]])
+    loss, n = masked_mse(pred, target, dims, steps)
+    assert int(n) == 2 and float(loss) == pytest.approx((1 + 9) / 2)
+
+
+def test_save_load_identical_outputs(tmp_path) -> None:
+    cfg = tiny_config(dropout=0.1)
+    torch.manual_seed(3)
+    model = RAEAGenerator(cfg).eval()
+    save_file(model.state_dict(), str(tmp_path / "model.safetensors"))
+    torch.manual_seed(99)
+    other = RAEAGenerator(cfg).eval()
+    other.load_state_dict(load_file(str(tmp_path / "model.safetensors")))
+    batch = _batch(cfg)
+    torch.testing.assert_close(other.predict(batch), model.predict(batch), atol=0, rtol=0)
+
+
+def test_bad_batch_names_the_key() -> None:
+    cfg = tiny_config()
+    batch = _batch(cfg)
+    batch["ret_actions"] = batch["ret_actions"][:, :1]
+    with pytest.raises(ValueError, match="ret_actions.*expected"):
+        RAEAGenerator(cfg)(batch)
+    del batch["action"]
+    with pytest.raises(ValueError, match="missing.*'action'"):
+        RAEAGenerator(cfg)(batch)
