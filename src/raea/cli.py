@@ -17,7 +17,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "data": ("raea.datasets.commands", "Inspect and validate an episode dataset (LeRobot v2.1/v3.0)."),
     "bank": ("raea.bank.commands", "Build, inspect, verify and query a policy memory bank."),
     "train": ("raea.train.commands", "Train the policy generator by behaviour cloning."),
-    "baseline": ("raea.baselines.commands", "Train a baseline on the same demos (pretrained-feature MLP, VINN)."),
+    "baseline": (
+        "raea.baselines.commands",
+        "Train a baseline on the same demos (pretrained-feature MLP, VINN).",
+    ),
     "eval": ("raea.eval.commands", "Roll a trained policy out in the simulator and report success rates."),
     "reproduce": ("raea.eval.reproduce", "Run the paper's experiment end to end and write a report."),
 }

@@ -1,0 +1,176 @@
+"""The reproduction report: tables like the paper's, bar charts like its Figures 5-6, ablations, videos.
+
+Everything in the report is computed from the evaluation cells on disk, so rerunning the same command
+regenerates the same report.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from raea.eval.stats import ALL_TASKS_LABEL, Summary, summarise
+
+
+def _fmt(s: Summary | None) -> str:
+    if s is None:
+        return "–"
+    spread = f" ± {100 * s.over_seeds.std:.1f}" if s.over_seeds.n > 1 else ""
+    return f"{100 * s.rate:.1f}{spread} [{100 * s.ci_low:.0f}–{100 * s.ci_high:.0f}]"
+
+
+def _table(rows: Sequence[Summary], methods: Sequence[str], tasks: Sequence[str], demos: int) -> str:
+    index = {(r.method, r.task): r for r in rows if r.demos == demos}
+    cols = [*tasks, ALL_TASKS_LABEL]
+    head = "| method | " + " | ".join("**mean**" if t == ALL_TASKS_LABEL else t for t in cols) + " |"
+    lines = [head, "|" + "---|" * (len(cols) + 1)]
+    for m in methods:
+        if not any((m, t) in index for t in cols):
+            continue
+        lines.append(f"| {m} | " + " | ".join(_fmt(index.get((m, t))) for t in cols) + " |")
+    return "\n".join(lines)
+
+
+def _bar_chart(
+    rows: Sequence[Summary], methods: Sequence[str], tasks: Sequence[str], demos: int, path: Path
+) -> bool:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    index = {(r.method, r.task): r for r in rows if r.demos == demos}
+    methods = [m for m in methods if any((m, t) in index for t in tasks)]
+    if not methods:
+        return False
+    cols = [*tasks, ALL_TASKS_LABEL] if len(tasks) > 1 else list(tasks)
+    x = np.arange(len(cols))
+    width = 0.8 / len(methods)
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.6 * len(cols) + 1), 3.2), dpi=120)
+    for i, m in enumerate(methods):
+        vals, lo, hi = [], [], []
+        for t in cols:
+            r = index.get((m, t))
+            vals.append(100 * r.rate if r else 0.0)
+            lo.append(100 * (r.rate - r.ci_low) if r else 0.0)
+            hi.append(100 * (r.ci_high - r.rate) if r else 0.0)
+        ax.bar(x + (i - (len(methods) - 1) / 2) * width, vals, width, yerr=[lo, hi], capsize=2, label=m)
+    ax.set_xticks(x, [c.replace("-v3", "") if c != ALL_TASKS_LABEL else "mean" for c in cols], fontsize=8)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(f"Meta-World, {demos} demonstrations (95% Wilson intervals)", fontsize=9)
+    ax.legend(fontsize=7, ncol=min(4, len(methods)))
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return True
+
+
+def _videos(cells: Sequence[Any], work: Path, out: Path, per_method: int = 1) -> list[tuple[str, str, bool]]:
+    """Copies up to ``per_method`` rollout videos of each method into the report; returns (method, file, success)."""
+    kept: list[tuple[str, str, bool]] = []
+    counts: dict[str, int] = {}
+    (out / "videos").mkdir(parents=True, exist_ok=True)
+    for c in cells:
+        for r in c.rollouts:
+            if not r.video or counts.get(c.key.method, 0) >= per_method:
+                continue
+            src = work / "eval" / r.video
+            if not src.exists():
+                continue
+            name = f"{c.key.method}__{c.key.task}__demos{c.key.demos}__seed{c.key.train_seed}.mp4"
+            shutil.copyfile(src, out / "videos" / name)
+            counts[c.key.method] = counts.get(c.key.method, 0) + 1
+            kept.append((c.key.method, f"videos/{name}", r.success))
+    return kept
+
+
+def _verdict(rows: Sequence[Summary], demos_list: Sequence[int], methods: Sequence[str]) -> list[str]:
+    """One line per (demos, baseline): RAEA's pooled rate against the baseline's, intervals overlapping or not."""
+    index = {(r.method, r.demos): r for r in rows if r.task == ALL_TASKS_LABEL}
+    lines = []
+    for n in demos_list:
+        ours = index.get(("raea", n))
+        if ours is None:
+            continue
+        for m in methods:
+            if m == "raea" or (m, n) not in index:
+                continue
+            other = index[(m, n)]
+            diff = 100 * (ours.rate - other.rate)
+            overlap = ours.ci_low <= other.ci_high and other.ci_low <= ours.ci_high
+            word = (
+                "intervals overlap: no clear difference"
+                if overlap
+                else ("RAEA better" if diff > 0 else "RAEA worse")
+            )
+            lines.append(
+                f"- {n} demos, RAEA vs {m}: {100 * ours.rate:.1f}% vs {100 * other.rate:.1f}% "
+                f"({diff:+.1f} points; {word})"
+            )
+    return lines
+
+
+def write_report(
+    cells: Sequence[Any],
+    preset: Any,
+    *,
+    work: Path,
+    out: Path,
+    main_methods: Sequence[str],
+    ablations: Mapping[str, Sequence[str]],
+) -> Path:
+    """Writes ``out/report.md`` (+ ``summary.json``, bar charts, videos) from evaluation cells."""
+    out.mkdir(parents=True, exist_ok=True)
+    rows = summarise([c.outcome() for c in cells])
+    tasks, demos_list = list(preset.tasks), sorted({c.key.demos for c in cells if c.key.demos is not None})
+    md = [
+        "# RAEA on Meta-World: reproduction report",
+        "",
+        f"Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} on {platform.machine()}, "
+        f"{os.cpu_count()} CPU cores, no GPU. Preset: `{json.dumps(asdict(preset))}`.",
+        "",
+        "Cells: success rate in % over pooled rollouts, `± std` over training seeds (when >1 seed), "
+        "[95% Wilson interval]. Evaluation seeds are disjoint from demo seeds; the bank holds no evaluated task.",
+        "",
+    ]
+    for n in demos_list:
+        md += [f"## {n} demonstrations", "", _table(rows, main_methods, tasks, n), ""]
+        fig = out / f"metaworld_{n}demos.png"
+        if _bar_chart(rows, main_methods, tasks, n, fig):
+            md += [f"![Meta-World, {n} demos]({fig.name})", ""]
+    md += [
+        "## Does retrieval help here?",
+        "",
+        *(_verdict(rows, demos_list, main_methods) or ["- not enough cells yet"]),
+        "",
+    ]
+    if demos_list:
+        for name, methods in ablations.items():
+            present = {r.method for r in rows if r.demos == min(demos_list)} & set(methods)
+            if len(present) > 1:
+                table = _table(rows, methods, tasks, min(demos_list))
+                title = {
+                    "status": "status information (paper Table 3)",
+                    "modalities": "modalities (paper Table 2)",
+                }
+                md += [f"## Ablation: {title.get(name, name)}, {min(demos_list)} demos", "", table, ""]
+    vids = _videos(cells, work, out)
+    if vids:
+        md += ["## Rollout videos", ""]
+        md += [f"- [{m}]({path}) ({'success' if ok else 'failure'})" for m, path, ok in vids]
+        md += [""]
+    report = out / "report.md"
+    report.write_text("\n".join(md))
+    (out / "summary.json").write_text(
+        json.dumps([{**asdict(r), "over_seeds": asdict(r.over_seeds)} for r in rows], indent=1)
+    )
+    return report

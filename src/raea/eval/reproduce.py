@@ -1,0 +1,337 @@
+"""``raea reproduce metaworld``: the paper's Meta-World experiment end to end (paper §4, Fig. 6, Tables 2-3).
+
+collect target demos (10 / 25 per evaluated task) -> collect the bank's demos from the *other* tasks ->
+build the policy memory bank -> train RAEA and every baseline for each training seed -> evaluate in the
+simulator -> write a report folder (markdown tables, bar charts, ablations, videos).
+
+Every stage is resumable and skips finished work: collection and bank builds resume by themselves, a
+training run whose folder already holds a finished model is skipped, and finished evaluation cells are
+reused. A run cut off by the end of a session continues where it stopped when the same command is rerun.
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Literal
+
+import tyro
+
+METHODS: dict[str, tuple[str, ...]] = {
+    # method label -> the CLI arguments that train it (after the demos/out/seed arguments)
+    "raea": ("train", "--bank", "{bank}"),
+    "bc": ("train", "--k", "0"),
+    "mlp": ("baseline", "mlp"),
+    "vinn": ("baseline", "vinn"),
+    # paper Table 3: what the retrieved policies carry
+    "raea-no-proprio": ("train", "--bank", "{bank}", "--status", "no_proprio"),
+    "raea-no-action-proprio": ("train", "--bank", "{bank}", "--status", "no_action_proprio"),
+}
+"""How each method is trained; ``{bank}`` is replaced by the bank folder."""
+
+MAIN_METHODS = ("raea", "bc", "mlp", "vinn")
+ABLATIONS = {"status": ("raea", "raea-no-proprio", "raea-no-action-proprio")}
+
+
+@dataclass(frozen=True)
+class Preset:
+    """The size of one reproduction.
+
+    Attributes:
+        tasks: evaluated tasks (the bank never holds them).
+        demos: target demonstrations per task, one training set each.
+        train_seeds: training seeds per (task, demos, method).
+        rollouts: evaluation rollouts per cell.
+        bank_tasks: tasks whose demos fill the bank; ``()`` = every Meta-World task not evaluated.
+        bank_episodes: demos per bank task.
+        methods: methods trained and evaluated.
+        ablations: ablation methods, trained at the smallest demo count only.
+        steps: training steps override (``None`` = each trainer's default).
+        cameras: cameras the policies see.
+        size: image size.
+        max_steps: rollout step limit (Meta-World's is 500).
+        train_args: extra arguments for every ``raea train`` call.
+    """
+
+    tasks: tuple[str, ...]
+    demos: tuple[int, ...]
+    train_seeds: tuple[int, ...]
+    rollouts: int
+    bank_tasks: tuple[str, ...]
+    bank_episodes: int
+    methods: tuple[str, ...]
+    ablations: tuple[str, ...] = ()
+    steps: int | None = None
+    cameras: str = "corner,topview"
+    size: int = 128
+    max_steps: int = 500
+    train_args: tuple[str, ...] = ()
+
+
+PRESETS: dict[str, Preset] = {
+    "quick": Preset(
+        tasks=("drawer-open-v3",),
+        demos=(10,),
+        train_seeds=(0,),
+        rollouts=10,
+        bank_tasks=(
+            "drawer-close-v3",
+            "window-open-v3",
+            "door-open-v3",
+            "button-press-topdown-wall-v3",
+            "faucet-open-v3",
+            "reach-v3",
+        ),
+        bank_episodes=5,
+        methods=("raea", "bc"),
+    ),
+    # the test suite's end-to-end run: every stage, as small as it gets
+    "smoke": Preset(
+        tasks=("drawer-open-v3",),
+        demos=(2,),
+        train_seeds=(0,),
+        rollouts=2,
+        bank_tasks=("drawer-close-v3",),
+        bank_episodes=2,
+        methods=("raea", "bc"),
+        steps=4,
+        cameras="corner",
+        size=64,
+        max_steps=40,
+        train_args=("--threads", "1", "--batch-size", "8", "--checkpoint-every", "2"),
+    ),
+    "paper": Preset(
+        tasks=("assembly-v3", "bin-picking-v3", "button-press-topdown-v3", "drawer-open-v3", "hammer-v3"),
+        demos=(10, 25),
+        train_seeds=(0, 1, 2, 3, 4),
+        rollouts=30,
+        bank_tasks=(),
+        bank_episodes=20,
+        methods=MAIN_METHODS,
+        ablations=("raea-no-proprio", "raea-no-action-proprio"),
+    ),
+}
+
+DEMO_SEED = 0
+"""Base collection seed of the target demos."""
+BANK_SEED = 1
+"""Base collection seed of the bank's demos (other tasks, so disjoint anyway; a different base keeps it obvious)."""
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    """Reproduce the paper's Meta-World experiment end to end.
+
+    Attributes:
+        suite: benchmark (only ``metaworld`` here).
+        preset: ``quick`` (one task, one seed, few rollouts) or ``paper`` (the full protocol).
+        work: folder for demos, the bank, runs and evaluation cells (large; not committed).
+        report: folder for the report (markdown, plots, a few small videos).
+        steps: override the training steps of every method (smoke runs).
+        rollouts: override rollouts per cell.
+        seeds: override the training seeds, e.g. ``0,1,2``.
+        tasks: override the evaluated tasks (comma-separated).
+        methods: override the methods (comma-separated; see ``METHODS``).
+        workers: processes for collection and rollouts.
+        skip_ablations: do not train the ablation methods.
+    """
+
+    suite: Literal["metaworld"] = "metaworld"
+    preset: str = "quick"
+    work: Path | None = None
+    report: Path | None = None
+    steps: int | None = None
+    rollouts: int | None = None
+    seeds: str | None = None
+    tasks: str | None = None
+    methods: str | None = None
+    workers: int = 2
+    skip_ablations: bool = False
+
+    def __post_init__(self) -> None:
+        if self.preset not in PRESETS:
+            close = difflib.get_close_matches(self.preset, list(PRESETS), n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise ValueError(f"unknown --preset {self.preset!r} (known: {', '.join(PRESETS)}){hint}")
+        for m in _split(self.methods):
+            if m not in METHODS:
+                close = difflib.get_close_matches(m, list(METHODS), n=1)
+                hint = f"; did you mean {close[0]!r}?" if close else ""
+                raise ValueError(f"unknown method {m!r} in --methods (known: {', '.join(METHODS)}){hint}")
+
+    def resolved(self) -> Preset:
+        """The preset with this config's overrides applied."""
+        p = PRESETS[self.preset]
+        if self.tasks:
+            from raea.sim.metaworld import resolve_tasks
+
+            p = replace(p, tasks=tuple(resolve_tasks(self.tasks)))
+        if self.seeds:
+            p = replace(p, train_seeds=tuple(int(s) for s in _split(self.seeds)))
+        if self.methods:
+            p = replace(p, methods=tuple(_split(self.methods)))
+        if self.skip_ablations:
+            p = replace(p, ablations=())
+        if self.rollouts is not None:
+            p = replace(p, rollouts=self.rollouts)
+        if self.steps is not None:
+            p = replace(p, steps=self.steps)
+        return p
+
+    @property
+    def work_dir(self) -> Path:
+        return self.work or Path("out") / f"reproduce-{self.suite}-{self.preset}"
+
+    @property
+    def report_dir(self) -> Path:
+        return self.report or Path("results") / f"{self.suite}-{self.preset}"
+
+
+def _split(spec: str | None) -> list[str]:
+    return [s.strip() for s in (spec or "").split(",") if s.strip()]
+
+
+def _raea(args: Sequence[str]) -> None:
+    """Runs one ``raea`` subcommand in this process; a non-zero status stops the reproduction."""
+    from raea.cli import main
+
+    print(f"\n[reproduce] raea {' '.join(args)}", file=sys.stderr, flush=True)
+    status = main(list(args))
+    if status != 0:
+        raise RuntimeError(f"'raea {' '.join(args)}' exited with status {status}")
+
+
+def bank_tasks(p: Preset) -> list[str]:
+    """The bank's tasks: the preset's, or every Meta-World task not evaluated; never an evaluated one."""
+    from raea.sim.metaworld import ALL_TASKS
+
+    tasks = list(p.bank_tasks) or [t for t in ALL_TASKS if t not in p.tasks]
+    leaked = sorted(set(tasks) & set(p.tasks))
+    if leaked:
+        raise ValueError(f"the bank would hold evaluated task(s) {leaked}: remove them from bank_tasks")
+    return tasks
+
+
+def collect_stage(p: Preset, work: Path, workers: int) -> None:
+    """Target demos per (task, demos) and the bank's demos; each collection resumes by itself."""
+    common = ["--cameras", p.cameras, "--size", str(p.size), "--workers", str(workers)]
+    for task in p.tasks:
+        for n in p.demos:
+            out = work / "demos" / f"{task}-{n}"
+            _raea(
+                ["collect", "metaworld", "--tasks", task, "--episodes", str(n), "--out", str(out)]
+                + ["--seed", str(DEMO_SEED), *common]
+            )
+    _raea(
+        ["collect", "metaworld", "--tasks", ",".join(bank_tasks(p)), "--episodes", str(p.bank_episodes)]
+        + ["--out", str(work / "bank-demos"), "--seed", str(BANK_SEED), *common]
+    )
+    _raea(["bank", "build", "--source", str(work / "bank-demos"), "--out", str(work / "bank")])
+
+
+def run_dir(work: Path, method: str, task: str, demos: int, seed: int) -> Path:
+    return work / "runs" / method / f"{task}-{demos}-seed{seed}"
+
+
+DONE_MARKER = ".reproduce-done"
+"""Written into a run folder once its training finished and it was labelled; a rerun skips it."""
+
+
+def train_stage(p: Preset, work: Path) -> list[tuple[str, str, int, int, Path]]:
+    """Trains every (method, task, demos, seed); returns the runs. Finished runs are skipped."""
+    runs = []
+    jobs = [(m, n) for m in p.methods for n in p.demos] + [(m, min(p.demos)) for m in p.ablations]
+    for method, n in jobs:
+        for task in p.tasks:
+            for seed in p.train_seeds:
+                run = run_dir(work, method, task, n, seed)
+                runs.append((method, task, n, seed, run))
+                if (run / DONE_MARKER).exists():
+                    continue
+                cmd = [a.format(bank=work / "bank") for a in METHODS[method]]
+                cmd += [
+                    "--demos",
+                    str(work / "demos" / f"{task}-{n}"),
+                    "--out",
+                    str(run),
+                    "--seed",
+                    str(seed),
+                ]
+                if p.steps is not None and method != "vinn":
+                    cmd += ["--steps", str(p.steps)]
+                if cmd[0] == "train":
+                    cmd += list(p.train_args)
+                _raea(cmd)
+                _label(run, method, n, seed)
+                (run / DONE_MARKER).write_text(time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+    return runs
+
+
+def _label(run: Path, method: str, demos: int, seed: int) -> None:
+    """Records the method label, demo count and seed in the run's config.json (used as the eval cell key)."""
+    from raea.eval.policies import write_run_config
+
+    path = run / "config.json"
+    cfg = json.loads(path.read_text())
+    cfg.update(method=method, num_demos=demos, seed=seed)
+    write_run_config(run, cfg)
+
+
+def eval_stage(p: Preset, work: Path, runs: Sequence[tuple[str, str, int, int, Path]], workers: int) -> list:
+    """Evaluates every run on its task; finished cells are reused. Returns the cell results."""
+    from raea.eval.rollout import evaluate_policy
+
+    cells: list = []
+    for _, task, _, _, run in runs:
+        result = evaluate_policy(
+            run,
+            [task],
+            out=work / "eval",
+            rollouts=p.rollouts,
+            seeds=(0,),
+            videos=1,
+            workers=workers,
+            max_steps=p.max_steps,
+        )
+        cells += result.cells
+    return cells
+
+
+def run(cfg: ReproduceConfig) -> int:
+    """Runs every stage of the reproduction and writes the report; prints the main table."""
+    from raea.eval.report import write_report
+
+    p = cfg.resolved()
+    work = cfg.work_dir
+    work.mkdir(parents=True, exist_ok=True)
+    (work / "preset.json").write_text(json.dumps(asdict(p), indent=2))
+    t0 = time.time()
+    collect_stage(p, work, cfg.workers)
+    runs = train_stage(p, work)
+    cells = eval_stage(p, work, runs, cfg.workers)
+    report = write_report(
+        cells, p, work=work, out=cfg.report_dir, main_methods=p.methods, ablations=ABLATIONS
+    )
+    print(report.read_text())
+    print(f"[reproduce] finished in {(time.time() - t0) / 60:.1f} min; report: {report}", file=sys.stderr)
+    return 0
+
+
+def cli(argv: list[str], prog: str) -> int:
+    """``raea reproduce metaworld [--preset quick|paper] ...``."""
+    if argv and argv[0] == "metaworld":
+        argv = argv[1:]
+    elif argv and not argv[0].startswith("-"):
+        print(f"{prog}: unknown suite {argv[0]!r}; known: metaworld", file=sys.stderr)
+        return 2
+    try:
+        cfg = tyro.cli(ReproduceConfig, args=argv, prog=f"{prog} metaworld")
+        return run(cfg)
+    except (ValueError, RuntimeError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 1
