@@ -6,7 +6,6 @@
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 RAEA   := $(VENV)/bin/raea
-OUT    ?= out/quickstart
 PYTEST_ARGS ?= -m "not slow"
 
 export MUJOCO_GL ?= egl
@@ -19,7 +18,7 @@ install:
 	bash scripts/install.sh
 
 quickstart: install
-	bash scripts/quickstart.sh $(OUT)
+	bash scripts/quickstart.sh
 
 lint: install
 	$(VENV)/bin/ruff check src tests benchmarks

@@ -1,10 +1,7 @@
 #!/usr/bin/env bash
-# The README's main job on a small default: collect demos -> (bank -> train -> evaluate -> report as the
-# later stages land). Resumable: rerunning skips finished work.
+# The README's main job on a small default: collect demos -> build a bank -> train RAEA and the
+# retrieval-off baseline -> evaluate both in Meta-World -> report. Rerunning skips finished work.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-OUT=${1:-out/quickstart}
-RAEA=.venv/bin/raea
-mkdir -p "$OUT"
-$RAEA collect metaworld --tasks drawer-open-v3 --episodes 5 --cameras corner,topview --size 128 --out "$OUT/demos" --seed 0
-$RAEA data info "$OUT/demos"
+export MUJOCO_GL=${MUJOCO_GL:-egl} HF_HUB_OFFLINE=1 TOKENIZERS_PARALLELISM=false
+exec .venv/bin/raea reproduce metaworld --preset quick "$@"
