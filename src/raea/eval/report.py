@@ -158,10 +158,7 @@ def write_report(
             present = {r.method for r in rows if r.demos == min(demos_list)} & set(methods)
             if len(present) > 1:
                 table = _table(rows, methods, tasks, min(demos_list))
-                title = {
-                    "status": "status information (paper Table 3)",
-                    "modalities": "modalities (paper Table 2)",
-                }
+                title = {"status": "status information (paper Table 3)"}
                 md += [f"## Ablation: {title.get(name, name)}, {min(demos_list)} demos", "", table, ""]
     vids = _videos(cells, work, out)
     if vids:

@@ -89,6 +89,7 @@ PRESETS: dict[str, Preset] = {
         ),
         bank_episodes=5,
         methods=("raea", "bc"),
+        steps=1000,
     ),
     # the test suite's end-to-end run: every stage, as small as it gets
     "smoke": Preset(
