@@ -91,6 +91,17 @@ PRESETS: dict[str, Preset] = {
         methods=("raea", "bc"),
         steps=1000,
     ),
+    # the five suite tasks at 10 demos, one seed: a first answer to "does retrieval help?" in ~45 min
+    "pilot": Preset(
+        tasks=("assembly-v3", "bin-picking-v3", "button-press-topdown-v3", "drawer-open-v3", "hammer-v3"),
+        demos=(10,),
+        train_seeds=(0,),
+        rollouts=10,
+        bank_tasks=(),
+        bank_episodes=5,
+        methods=("raea", "bc"),
+        steps=1000,
+    ),
     # the test suite's end-to-end run: every stage, as small as it gets
     "smoke": Preset(
         tasks=("drawer-open-v3",),
