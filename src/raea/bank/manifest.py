@@ -17,12 +17,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from raea.atomic import write_bytes_atomic
 
 SCHEMA_VERSION = 1
 FORMAT_NAME = "raea-memory-bank"
@@ -33,21 +34,6 @@ SEGMENTS_DIR = "segments"
 
 class BankError(ValueError):
     """A bank directory is missing, corrupt or incompatible; the message names the file and the value."""
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Writes ``data`` to ``path`` via a temp file in the same folder, fsync, then ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
@@ -75,7 +61,7 @@ def _canonical(manifest: Mapping[str, Any]) -> bytes:
 def write_manifest(root: Path, manifest: dict[str, Any]) -> None:
     """Stamps the manifest's self-checksum and writes it atomically (this is the commit point)."""
     manifest["manifest_sha256"] = hashlib.sha256(_canonical(manifest)).hexdigest()
-    atomic_write_bytes(root / MANIFEST, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
+    write_bytes_atomic(root / MANIFEST, (json.dumps(manifest, indent=1, sort_keys=True) + "\n").encode())
 
 
 def read_manifest(root: Path) -> dict[str, Any]:
@@ -151,7 +137,7 @@ def _header(rows: int, dim: int) -> bytes:
 
 def vectors_create(path: Path, dim: int) -> None:
     """Creates an empty ``(0, dim)`` float32 .npy file atomically."""
-    atomic_write_bytes(path, _header(0, dim))
+    write_bytes_atomic(path, _header(0, dim))
 
 
 def vectors_shape(path: Path) -> tuple[tuple[int, int], int]:

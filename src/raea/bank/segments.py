@@ -15,7 +15,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from raea.bank.manifest import BankError, atomic_write_bytes
+from raea.atomic import write_bytes_atomic
+from raea.bank.manifest import BankError
 from raea.schema import MAX_DIM, Fragment
 
 META_COLUMNS = ("fragment_id", "source", "episode_id", "task", "embodiment", "start", "length", "instruction")
@@ -58,7 +59,7 @@ def write_segment(path: Path, table: pa.Table) -> None:
     """Writes a segment atomically."""
     buf = io.BytesIO()
     pq.write_table(table, buf, compression="zstd")
-    atomic_write_bytes(path, buf.getvalue())
+    write_bytes_atomic(path, buf.getvalue())
 
 
 def read_segment(

@@ -14,7 +14,6 @@ import hashlib
 import json
 import os
 import sys
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +21,8 @@ from typing import Any
 
 import numpy as np
 from tqdm import tqdm
+
+from raea.atomic import save_npz_atomic
 
 
 def encoder_threads() -> int:
@@ -119,18 +120,6 @@ def _cache_file(cache: Path, root: Path, meta: Mapping[str, Any], identity: str,
     return cache / f"ep-{hashlib.sha256(blob.encode()).hexdigest()[:24]}.npz"
 
 
-def _save_npz_atomic(path: Path, **arrays: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz", dir=path.parent)
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def default_feature_cache() -> Path:
     """``$RAEA_CACHE/baseline-features`` (default ``~/.cache/raea/baseline-features``)."""
     return Path(os.environ.get("RAEA_CACHE", Path.home() / ".cache" / "raea")) / "baseline-features"
@@ -155,7 +144,7 @@ def _episode_features(
     p, a = ep.proprio.astype(np.float32), ep.actions.astype(np.float32)
     size, embodiment = int(ep.images[cams[0]].shape[1]), ep.embodiment.to_dict()
     emb = np.array(json.dumps(embodiment))
-    _save_npz_atomic(path, features=f, proprio=p, actions=a, image_size=np.int64(size), embodiment=emb)
+    save_npz_atomic(path, features=f, proprio=p, actions=a, image_size=np.int64(size), embodiment=emb)
     return f, p, a, size, embodiment
 
 

@@ -8,14 +8,13 @@ demos cover several tasks, neighbours are drawn from the frames of the observati
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from raea.atomic import save_npz_atomic
 from raea.baselines.common import (
     FrozenImageFeatures,
     fingerprint,
@@ -73,17 +72,6 @@ def knn_action(
     return (w[:, None] * actions[idx]).sum(0).astype(np.float32), idx, w.astype(np.float32)
 
 
-def _save_memory(path: Path, **arrays: Any) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npz", dir=path.parent)
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def build_vinn(
     demos: str | Path,
     out: str | Path,
@@ -134,7 +122,7 @@ def build_vinn(
     if finished_run(out, fp):
         return out
     out.mkdir(parents=True, exist_ok=True)
-    _save_memory(
+    save_npz_atomic(
         out / MEMORY_NAME, features=feats.features, actions=feats.actions, task_index=feats.task_index
     )
     extra = {"seed": seed, "vinn": asdict(config), "frames": len(feats.actions), "build_fingerprint": fp}

@@ -9,15 +9,14 @@ checksum, step limit, cameras, image size) equal the requested ones; otherwise i
 from __future__ import annotations
 
 import json
-import os
 import re
-import tempfile
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from raea.atomic import write_json_atomic
 from raea.eval.stats import Outcome
 
 CELL_SCHEMA_VERSION = 1
@@ -194,21 +193,6 @@ def cell_path(out: str | Path, key: CellKey) -> Path:
     return Path(out) / "cells" / _safe(key.suite) / _safe(key.task) / f"{key.stem}.json"
 
 
-def write_json_atomic(path: Path, payload: Mapping[str, Any]) -> None:
-    """Writes JSON to a temp file in ``path``'s folder, fsyncs it, then renames it over ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_cell(out: str | Path, result: CellResult) -> Path:
     """Writes a finished cell atomically; returns its path."""
     if result.n != result.params.rollouts * len(result.params.seeds):
@@ -221,7 +205,7 @@ def save_cell(out: str | Path, result: CellResult) -> Path:
             result.key, result.params, result.rollouts, result.policy, datetime.now(UTC).isoformat()
         )
     path = cell_path(out, result.key)
-    write_json_atomic(path, result.to_dict())
+    write_json_atomic(path, result.to_dict(), indent=1)
     return path
 
 

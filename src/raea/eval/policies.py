@@ -203,7 +203,7 @@ class RandomPolicy:
 
 def write_run_config(run_dir: str | Path, config: dict) -> Path:
     """Writes ``RUN/config.json`` atomically (used by the baselines and tests); returns its path."""
-    from raea.eval.cells import write_json_atomic
+    from raea.atomic import write_json_atomic
 
     path = Path(run_dir) / CONFIG_NAME
     write_json_atomic(path, config)

@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import difflib
 import json
-import os
-import tempfile
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from raea.atomic import write_json_atomic
 from raea.schema import MAX_DIM
 
 STD_FLOOR = 1e-2
@@ -170,17 +169,3 @@ def compute_normalizer(groups: Mapping[str, Mapping[str, tuple[np.ndarray, np.nd
         groups: embodiment -> {"action": (values (n, 9), mask (9,)), "proprio": (values, mask)}.
     """
     return Normalizer({e: {k: Stats.compute(*per[k]) for k in KINDS} for e, per in groups.items()})
-
-
-def write_json_atomic(path: Path, obj: object) -> None:
-    """Writes ``obj`` as JSON to a temp file beside ``path`` and renames it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

@@ -24,9 +24,10 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import Tensor
 
+from raea.atomic import write_json_atomic
 from raea.policy.configuration_raea import RAEAConfig
 from raea.policy.modeling_raea import RAEAGenerator
-from raea.policy.normalize import Normalizer, write_json_atomic
+from raea.policy.normalize import Normalizer
 from raea.schema import EmbodimentSpec
 
 MODEL_FILE = "model.safetensors"

@@ -21,9 +21,9 @@ from typing import Any
 import torch
 import tyro
 
+from raea.atomic import write_json_atomic
 from raea.policy.configuration_raea import CROSS_ATTENTION_CHOICES, STATUS_CHOICES, RAEAConfig, _choice
 from raea.policy.modeling_raea import RAEAGenerator, param_count
-from raea.policy.normalize import write_json_atomic
 from raea.policy.policy import CONFIG_FILE, STATS_FILE, bank_identity, save_generator
 from raea.train.data import DemoBatchSource, cache_features, dataset_fingerprint, demo_normalizer
 from raea.train.trainer import TrainConfig, Trainer, get_preset

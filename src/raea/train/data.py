@@ -20,7 +20,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from raea.atomic import save_npz_atomic
 from raea.policy.configuration_raea import RAEAConfig
 from raea.policy.normalize import Normalizer, compute_normalizer
 from raea.schema import MAX_DIM
@@ -165,18 +165,6 @@ def dataset_fingerprint(dataset: Any) -> str:
     return h.hexdigest()[:16]
 
 
-def _save_npz_atomic(path: Path, **arrays: np.ndarray) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)  # type: ignore[arg-type]
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _encode_episode(dataset: Any, i: int, encoder: Any, cameras: list[str]) -> dict[str, np.ndarray]:
     ep = dataset.load_episode(i, cameras=cameras)
     image, text = encoder.encoders["image"], encoder.encoders["text"]
@@ -220,7 +208,7 @@ def cache_features(
             tmp = folder / f".ep-{i:05d}.tokens.tmp.npy"
             np.save(tmp, arrays.pop("tokens"))
             os.replace(tmp, tok)
-            _save_npz_atomic(npz, **arrays)
+            save_npz_atomic(npz, **arrays)
         with np.load(npz) as z:
             arrays = {name: z[name] for name in z.files}
         episode_id, task, embodiment = json.loads(str(arrays.pop("meta")))
