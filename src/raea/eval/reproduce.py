@@ -141,7 +141,8 @@ class ReproduceConfig:
 
     Attributes:
         suite: benchmark (only ``metaworld`` here).
-        preset: ``quick`` (one task, one seed, few rollouts) or ``paper`` (the full protocol).
+        preset: ``quick`` (one task, one seed, few rollouts), ``pilot`` (the five suite tasks, one seed),
+            ``paper`` (the full protocol) or ``smoke`` (the test suite's tiny end-to-end run).
         work: folder for demos, the bank, runs and evaluation cells (large; not committed).
         report: folder for the report (markdown, plots, a few small videos).
         steps: override the training steps of every method (smoke runs).
