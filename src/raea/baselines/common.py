@@ -39,8 +39,22 @@ def run_config(policy_type: str, demos: str | Path, feats: DemoFeatures, extra: 
     }
 
 
-def fingerprint(parts: Mapping[str, Any]) -> str:
-    """Stable short hash of what a run was built from (to skip rebuilding a finished identical run)."""
+def fingerprint(demos: str | Path, feats: DemoFeatures, params: Mapping[str, Any]) -> str:
+    """Stable short hash of what a run was built from (to skip rebuilding a finished identical run).
+
+    Args:
+        demos: the dataset folder.
+        feats: the demo features the run uses.
+        params: the method's own settings, e.g. ``{"mlp": asdict(config)}``.
+    """
+    parts = {
+        **params,
+        "demos": str(Path(demos).resolve()),
+        "eps": feats.episodes_per_task,
+        "cams": feats.cameras,
+        "enc": feats.encoder_identity,
+        "n": len(feats.actions),
+    }
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

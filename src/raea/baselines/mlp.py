@@ -187,16 +187,7 @@ def train_mlp(
         progress=progress,
     )
     out = Path(out)
-    fp = fingerprint(
-        {
-            "mlp": asdict(config),
-            "demos": str(Path(demos).resolve()),
-            "eps": feats.episodes_per_task,
-            "cams": feats.cameras,
-            "enc": feats.encoder_identity,
-            "n": len(feats.actions),
-        }
-    )
+    fp = fingerprint(demos, feats, {"mlp": asdict(config)})
     if finished_run(out, fp):
         return out
     net, stats, loss = fit_mlp(feats, config, progress)

@@ -108,17 +108,7 @@ def build_vinn(
         progress=progress,
     )
     out = Path(out)
-    fp = fingerprint(
-        {
-            "vinn": asdict(config),
-            "seed": seed,
-            "demos": str(Path(demos).resolve()),
-            "eps": feats.episodes_per_task,
-            "cams": feats.cameras,
-            "enc": feats.encoder_identity,
-            "n": len(feats.actions),
-        }
-    )
+    fp = fingerprint(demos, feats, {"vinn": asdict(config), "seed": seed})
     if finished_run(out, fp):
         return out
     out.mkdir(parents=True, exist_ok=True)
