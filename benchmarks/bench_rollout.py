@@ -6,7 +6,13 @@ both cores, in a fresh output folder (nothing reused). Per policy it reports the
 throughput (env steps / wall second, both workers), and per rollout the median / min / max of seconds and
 of steps per second. The collected demos and trained baselines are kept in ``--work`` and reused.
 
+``--raea-run RUN`` also evaluates an already trained RAEA run (read only; its cells go under ``--work``).
+``--render lazy|every|both`` measures rendering only the observations a policy reads (the default) against
+rendering after every step; ``both`` runs each policy in both modes, "every" first.
+
     .venv/bin/python benchmarks/bench_rollout.py --out benchmarks/results/rollout.json
+    .venv/bin/python benchmarks/bench_rollout.py --policies raea --raea-run RUN --render both --rollouts 4 \
+        --long-rollouts 0 --out benchmarks/results/rollout-render.json
 """
 
 from __future__ import annotations
@@ -57,18 +63,21 @@ def _prepare(args: argparse.Namespace, work: Path) -> dict[str, Path]:
     return {"expert": expert, "mlp": mlp, "vinn": vinn}
 
 
-def _measure(name: str, run: Path, args: argparse.Namespace, out: Path, task: str, rollouts: int) -> dict:
+def _measure(
+    name: str, run: Path, args: argparse.Namespace, out: Path, task: str, rollouts: int, render: str
+) -> dict:
     t = time.perf_counter()
     res = evaluate_policy(
         run,
         [task],
-        out=out / f"{name}-{task}",
+        out=out / f"{name}-{task}-{render}",
         rollouts=rollouts,
         seeds=[0],
         videos=0,
         workers=args.workers,
         max_steps=args.max_steps,
         progress=False,
+        render=render,
     )
     wall = time.perf_counter() - t
     (cell,) = res.cells
@@ -77,6 +86,7 @@ def _measure(name: str, run: Path, args: argparse.Namespace, out: Path, task: st
     return {
         "policy": name,
         "task": task,
+        "render": render,
         "rollouts": cell.n,
         "successes": cell.successes,
         "wall_s": wall,
@@ -99,7 +109,9 @@ def main() -> None:
     p.add_argument("--rollouts", type=int, default=6)
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--policies", default="expert,mlp,vinn")
+    p.add_argument("--policies", default="expert,mlp,vinn", help="any of expert, mlp, vinn, raea")
+    p.add_argument("--raea-run", type=Path, default=None, help="a trained RAEA RUN dir (for policy raea)")
+    p.add_argument("--render", choices=("lazy", "every", "both"), default="lazy")
     p.add_argument(
         "--long-task", default="hammer-v3", help="task not in the demos: baselines run all 500 steps"
     )
@@ -107,14 +119,24 @@ def main() -> None:
     p.add_argument("--work", type=Path, default=Path("/tmp/raea-bench-rollout"))
     p.add_argument("--out", type=Path, default=Path("benchmarks/results/rollout.json"))
     args = p.parse_args()
-    runs = _prepare(args, args.work)
+    names = args.policies.split(",")
+    if "raea" in names and args.raea_run is None:
+        p.error("--policies raea needs --raea-run RUN")
+    runs = _prepare(args, args.work) if set(names) - {"raea"} else {}
+    if args.raea_run is not None:
+        runs["raea"] = args.raea_run
+    unknown = sorted(set(names) - set(runs))
+    if unknown:
+        p.error(f"unknown policies {unknown}; choose from {sorted(runs)}")
+    modes = ("every", "lazy") if args.render == "both" else (args.render,)
     eval_out = args.work / f"eval-{int(time.time())}"
     load_before = os.getloadavg()
-    rows = [_measure(n, runs[n], args, eval_out, args.task, args.rollouts) for n in args.policies.split(",")]
+    rows = [_measure(n, runs[n], args, eval_out, args.task, args.rollouts, m) for n in names for m in modes]
     if args.long_task and args.long_rollouts > 0:  # a task the demos do not cover: full-length rollouts
         rows += [
-            _measure(n, runs[n], args, eval_out, args.long_task, args.long_rollouts)
-            for n in args.policies.split(",")
+            _measure(n, runs[n], args, eval_out, args.long_task, args.long_rollouts, m)
+            for n in names
+            for m in modes
         ]
     result = {
         "machine": "2-core CPU container (other jobs shared the cores; see load averages)",
@@ -130,12 +152,12 @@ def main() -> None:
     tmp.write_text(json.dumps(result, indent=1))
     tmp.replace(args.out)
     print(
-        f"\n{'policy':<8} {'task':<16} {'ok':>5} {'wall s':>7} {'steps/s (pool)':>15} {'s/rollout med [min, max]':>28} {'steps/s/rollout med':>20}"
+        f"\n{'policy':<8} {'render':<6} {'task':<16} {'ok':>5} {'wall s':>7} {'steps/s (pool)':>15} {'s/rollout med [min, max]':>28} {'steps/s/rollout med':>20}"
     )
     for r in rows:
         s, v = r["seconds_per_rollout"], r["steps_per_s_per_rollout"]
         print(
-            f"{r['policy']:<8} {r['task']:<16} {r['successes']:>2}/{r['rollouts']:<2} {r['wall_s']:7.1f} {r['throughput_steps_per_s']:15.1f} "
+            f"{r['policy']:<8} {r['render']:<6} {r['task']:<16} {r['successes']:>2}/{r['rollouts']:<2} {r['wall_s']:7.1f} {r['throughput_steps_per_s']:15.1f} "
             f"{s['median']:10.2f} [{s['min']:6.2f}, {s['max']:6.2f}] {v['median']:20.1f}"
         )
     print(f"load average before/after: {load_before} / {result['load_average_after']}; wrote {args.out}")

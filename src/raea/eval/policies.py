@@ -40,6 +40,30 @@ class Policy(Protocol):
         ...
 
 
+@runtime_checkable
+class ObservationAwarePolicy(Policy, Protocol):
+    """A :class:`Policy` that can say ahead of a step whether it will look at the camera images.
+
+    The method is optional: :func:`needs_observation` treats a policy without it as always looking. The
+    harness uses it to render the cameras only for the steps whose observation the policy reads (a
+    chunking policy reads one every ``n_action_steps`` steps); results are unchanged.
+    """
+
+    def needs_observation(self) -> bool:
+        """True if the next :meth:`select_action` call will read ``observation["images"]``.
+
+        Answers for an unchanged instruction: a caller that changes the instruction mid-episode must
+        pass rendered images with the new one.
+        """
+        ...
+
+
+def needs_observation(policy: Policy) -> bool:
+    """Whether ``policy``'s next ``select_action`` reads the images; True for policies that cannot say."""
+    method = getattr(policy, "needs_observation", None)
+    return True if method is None else bool(method())
+
+
 class LeakageError(RuntimeError):
     """The policy's memory bank or demonstrations contain data of what is being evaluated."""
 
@@ -167,6 +191,10 @@ class ExpertPolicy:
     def reset(self) -> None:
         """The scripted experts are stateless; nothing to clear."""
 
+    def needs_observation(self) -> bool:
+        """Never: the experts act on ``observation["state"]``."""
+        return False
+
     def select_action(self, observation: dict) -> np.ndarray:
         from metaworld.policies import ENV_POLICY_MAP
 
@@ -196,6 +224,10 @@ class RandomPolicy:
 
     def reset(self) -> None:
         """Random actions carry no episode state."""
+
+    def needs_observation(self) -> bool:
+        """Never: the actions ignore the observation."""
+        return False
 
     def select_action(self, observation: dict) -> np.ndarray:
         return self._rng.uniform(-1.0, 1.0, self.action_dim).astype(np.float32)

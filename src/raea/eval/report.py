@@ -16,7 +16,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from raea.eval.stats import ALL_TASKS_LABEL, Summary, summarise
+from raea.eval.stats import ALL_TASKS_LABEL, Outcome, Summary, spread, summarise, wilson_interval
 
 
 def _fmt(s: Summary | None) -> str:
@@ -93,30 +93,68 @@ def _videos(cells: Sequence[Any], work: Path, out: Path, per_method: int = 1) ->
     return kept
 
 
-def _verdict(rows: Sequence[Summary], demos_list: Sequence[int], methods: Sequence[str]) -> list[str]:
-    """One line per (demos, baseline): RAEA's pooled rate against the baseline's, intervals overlapping or not."""
-    index = {(r.method, r.demos): r for r in rows if r.task == ALL_TASKS_LABEL}
+def _verdict(outcomes: Sequence[Outcome], demos_list: Sequence[int], methods: Sequence[str]) -> list[str]:
+    """One line per (demos, baseline): RAEA against the baseline on the (task, training seed) pairs both have.
+
+    Pairing keeps a partial run honest: a method with more finished seeds is not compared on cells the
+    other lacks. Each line gives the pooled rates with Wilson intervals and the paired difference per
+    training seed (mean ± std over seeds).
+    """
+    table = {(o.method, o.demos, o.task, o.train_seed): (o.successes, o.rollouts) for o in outcomes}
     lines = []
     for n in demos_list:
-        ours = index.get(("raea", n))
-        if ours is None:
-            continue
+        ours_keys = {(t, s) for (m, d, t, s) in table if m == "raea" and d == n}
         for m in methods:
-            if m == "raea" or (m, n) not in index:
+            if m == "raea":
                 continue
-            other = index[(m, n)]
-            diff = 100 * (ours.rate - other.rate)
-            overlap = ours.ci_low <= other.ci_high and other.ci_low <= ours.ci_high
+            common = sorted(ours_keys & {(t, s) for (mm, d, t, s) in table if mm == m and d == n})
+            if not common:
+                continue
+            a = [table[("raea", n, t, s)] for t, s in common]
+            b = [table[(m, n, t, s)] for t, s in common]
+            ra, rb = sum(x for x, _ in a) / sum(y for _, y in a), sum(x for x, _ in b) / sum(y for _, y in b)
+            (la, ha), (lb, hb) = (wilson_interval(sum(x for x, _ in v), sum(y for _, y in v)) for v in (a, b))
+            seeds = sorted({s for _, s in common})
+            per_seed = []
+            for seed in seeds:
+                pa = [table[("raea", n, t, s)] for t, s in common if s == seed]
+                pb = [table[(m, n, t, s)] for t, s in common if s == seed]
+                per_seed.append(
+                    100
+                    * (
+                        sum(x for x, _ in pa) / sum(y for _, y in pa)
+                        - sum(x for x, _ in pb) / sum(y for _, y in pb)
+                    )
+                )
+            sp = spread(per_seed)
+            overlap = la <= hb and lb <= ha
             word = (
                 "intervals overlap: no clear difference"
                 if overlap
-                else ("RAEA better" if diff > 0 else "RAEA worse")
+                else ("RAEA better" if ra > rb else "RAEA worse")
             )
+            seed_txt = f"; per-seed difference {sp.mean:+.1f} ± {sp.std:.1f}" if sp.n > 1 else ""
             lines.append(
-                f"- {n} demos, RAEA vs {m}: {100 * ours.rate:.1f}% vs {100 * other.rate:.1f}% "
-                f"({diff:+.1f} points; {word})"
+                f"- {n} demos, RAEA vs {m} ({len(common)} task×seed cells, seeds {','.join(map(str, seeds))}): "
+                f"{100 * ra:.1f}% [{100 * la:.0f}–{100 * ha:.0f}] vs {100 * rb:.1f}% [{100 * lb:.0f}–{100 * hb:.0f}] "
+                f"({100 * (ra - rb):+.1f} points{seed_txt}; {word})"
             )
     return lines
+
+
+def _progress(progress: Mapping[str, Sequence[str]] | None) -> list[str]:
+    if not progress:
+        return []
+    done, left = list(progress.get("groups_done", ())), list(progress.get("groups_left", ()))
+    if not left:
+        return []
+    return [
+        "## Progress",
+        "",
+        f"This report is partial: {len(done)} of {len(done) + len(left)} groups are finished "
+        f"(done: {'; '.join(done)}). Still to run: {'; '.join(left)}. Rerunning the same command continues.",
+        "",
+    ]
 
 
 def write_report(
@@ -127,10 +165,12 @@ def write_report(
     out: Path,
     main_methods: Sequence[str],
     ablations: Mapping[str, Sequence[str]],
+    progress: Mapping[str, Sequence[str]] | None = None,
 ) -> Path:
     """Writes ``out/report.md`` (+ ``summary.json``, bar charts, videos) from evaluation cells."""
     out.mkdir(parents=True, exist_ok=True)
-    rows = summarise([c.outcome() for c in cells])
+    outcomes = [c.outcome() for c in cells]
+    rows = summarise(outcomes)
     tasks, demos_list = list(preset.tasks), sorted({c.key.demos for c in cells if c.key.demos is not None})
     md = [
         "# RAEA on Meta-World: reproduction report",
@@ -141,6 +181,7 @@ def write_report(
         "Cells: success rate in % over pooled rollouts, `± std` over training seeds (when >1 seed), "
         "[95% Wilson interval]. Evaluation seeds are disjoint from demo seeds; the bank holds no evaluated task.",
         "",
+        *_progress(progress),
     ]
     for n in demos_list:
         md += [f"## {n} demonstrations", "", _table(rows, main_methods, tasks, n), ""]
@@ -150,7 +191,7 @@ def write_report(
     md += [
         "## Does retrieval help here?",
         "",
-        *(_verdict(rows, demos_list, main_methods) or ["- not enough cells yet"]),
+        *(_verdict(outcomes, demos_list, main_methods) or ["- not enough cells yet"]),
         "",
     ]
     if demos_list:
@@ -158,7 +199,10 @@ def write_report(
             present = {r.method for r in rows if r.demos == min(demos_list)} & set(methods)
             if len(present) > 1:
                 table = _table(rows, methods, tasks, min(demos_list))
-                title = {"status": "status information (paper Table 3)"}
+                title = {
+                    "status": "status information (paper Table 3)",
+                    "modality": "retrieval-query modality (paper Table 2, the modalities Meta-World gives)",
+                }
                 md += [f"## Ablation: {title.get(name, name)}, {min(demos_list)} demos", "", table, ""]
     vids = _videos(cells, work, out)
     if vids:

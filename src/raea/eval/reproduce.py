@@ -4,9 +4,12 @@ collect target demos (10 / 25 per evaluated task) -> collect the bank's demos fr
 build the policy memory bank -> train RAEA and every baseline for each training seed -> evaluate in the
 simulator -> write a report folder (markdown tables, bar charts, ablations, videos).
 
-Every stage is resumable and skips finished work: collection and bank builds resume by themselves, a
-training run whose folder already holds a finished model is skipped, and finished evaluation cells are
-reused. A run cut off by the end of a session continues where it stopped when the same command is rerun.
+Runs go in seed-major groups (every main method at training seed 0, then seed 1, ..., then the ablations);
+each group is trained, evaluated in one process pool, and the report is rewritten, so a long run cut off
+midway still leaves a report of complete seeds. Every stage is resumable and skips finished work: collection
+and bank builds resume by themselves, a training run whose folder already holds a finished model is
+skipped, and finished evaluation cells are reused. A run cut off by the end of a session continues where it
+stopped when the same command is rerun.
 """
 
 from __future__ import annotations
@@ -31,11 +34,17 @@ METHODS: dict[str, tuple[str, ...]] = {
     # paper Table 3: what the retrieved policies carry
     "raea-no-proprio": ("train", "--bank", "{bank}", "--status", "no_proprio"),
     "raea-no-action-proprio": ("train", "--bank", "{bank}", "--status", "no_action_proprio"),
+    # paper Table 2, the modalities Meta-World gives: which inputs form the retrieval query
+    "raea-query-text": ("train", "--bank", "{bank}", "--query", "text"),
+    "raea-query-image": ("train", "--bank", "{bank}", "--query", "image"),
 }
 """How each method is trained; ``{bank}`` is replaced by the bank folder."""
 
 MAIN_METHODS = ("raea", "bc", "mlp", "vinn")
-ABLATIONS = {"status": ("raea", "raea-no-proprio", "raea-no-action-proprio")}
+ABLATIONS = {
+    "status": ("raea", "raea-no-proprio", "raea-no-action-proprio"),
+    "modality": ("raea", "raea-query-text", "raea-query-image"),
+}
 
 
 @dataclass(frozen=True)
@@ -51,6 +60,7 @@ class Preset:
         bank_episodes: demos per bank task.
         methods: methods trained and evaluated.
         ablations: ablation methods, trained at the smallest demo count only.
+        ablation_seeds: how many of ``train_seeds`` the ablations use (0 = all).
         steps: training steps override (``None`` = each trainer's default).
         cameras: cameras the policies see.
         size: image size.
@@ -66,6 +76,7 @@ class Preset:
     bank_episodes: int
     methods: tuple[str, ...]
     ablations: tuple[str, ...] = ()
+    ablation_seeds: int = 0
     steps: int | None = None
     cameras: str = "corner,topview"
     size: int = 128
@@ -125,7 +136,8 @@ PRESETS: dict[str, Preset] = {
         bank_tasks=(),
         bank_episodes=20,
         methods=MAIN_METHODS,
-        ablations=("raea-no-proprio", "raea-no-action-proprio"),
+        ablations=("raea-no-proprio", "raea-no-action-proprio", "raea-query-text", "raea-query-image"),
+        ablation_seeds=3,
     ),
 }
 
@@ -152,6 +164,7 @@ class ReproduceConfig:
         methods: override the methods (comma-separated; see ``METHODS``).
         workers: processes for collection and rollouts.
         skip_ablations: do not train the ablation methods.
+        train_threads: torch threads of every ``raea train`` (default: the trainer's; 1 when sharing the cores).
     """
 
     suite: Literal["metaworld"] = "metaworld"
@@ -165,6 +178,7 @@ class ReproduceConfig:
     methods: str | None = None
     workers: int = 2
     skip_ablations: bool = False
+    train_threads: int | None = None
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -255,34 +269,52 @@ DONE_MARKER = ".reproduce-done"
 """Written into a run folder once its training finished and it was labelled; a rerun skips it."""
 
 
-def train_stage(p: Preset, work: Path) -> list[tuple[str, str, int, int, Path]]:
-    """Trains every (method, task, demos, seed); returns the runs. Finished runs are skipped."""
-    runs = []
-    jobs = [(m, n) for m in p.methods for n in p.demos] + [(m, min(p.demos)) for m in p.ablations]
-    for method, n in jobs:
-        for task in p.tasks:
-            for seed in p.train_seeds:
-                run = run_dir(work, method, task, n, seed)
-                runs.append((method, task, n, seed, run))
-                if (run / DONE_MARKER).exists():
-                    continue
-                cmd = [a.format(bank=work / "bank") for a in METHODS[method]]
-                cmd += [
-                    "--demos",
-                    str(work / "demos" / f"{task}-{n}"),
-                    "--out",
-                    str(run),
-                    "--seed",
-                    str(seed),
-                ]
-                if p.steps is not None and method != "vinn":
-                    cmd += ["--steps", str(p.steps)]
-                if cmd[0] == "train":
-                    cmd += list(p.train_args)
-                _raea(cmd)
-                _label(run, method, n, seed)
-                (run / DONE_MARKER).write_text(time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-    return runs
+@dataclass(frozen=True)
+class Job:
+    """One training run (method, task, demos, training seed) and its folder."""
+
+    method: str
+    task: str
+    demos: int
+    seed: int
+    run: Path
+
+
+def plan(p: Preset, work: Path) -> list[tuple[str, list[Job]]]:
+    """The reproduction as groups of runs, in the order they are trained and evaluated.
+
+    Seed-major: every main method at training seed 0 (each demo count), then seed 1, ...; the ablations
+    follow, seed by seed (only the first ``ablation_seeds`` seeds, at the smallest demo count). Each group
+    is trained, then evaluated in one process pool, then the report is rewritten, so a run cut off after
+    any group leaves a report of complete, comparable seeds.
+    """
+
+    def jobs(methods: Sequence[str], n: int, seed: int) -> list[Job]:
+        return [Job(m, t, n, seed, run_dir(work, m, t, n, seed)) for m in methods for t in p.tasks]
+
+    groups = [(f"seed {s}, {n} demos", jobs(p.methods, n, s)) for s in p.train_seeds for n in p.demos]
+    if p.ablations:
+        seeds = p.train_seeds[: p.ablation_seeds] if p.ablation_seeds else p.train_seeds
+        groups += [(f"ablations, seed {s}", jobs(p.ablations, min(p.demos), s)) for s in seeds]
+    return groups
+
+
+def train_job(p: Preset, work: Path, job: Job, threads: int | None) -> None:
+    """Trains one run unless its folder is marked done."""
+    if (job.run / DONE_MARKER).exists():
+        return
+    cmd = [a.format(bank=work / "bank") for a in METHODS[job.method]]
+    cmd += ["--demos", str(work / "demos" / f"{job.task}-{job.demos}"), "--out", str(job.run)]
+    cmd += ["--seed", str(job.seed)]
+    if p.steps is not None and job.method != "vinn":
+        cmd += ["--steps", str(p.steps)]
+    if cmd[0] == "train":
+        cmd += list(p.train_args)
+        if threads is not None:
+            cmd += ["--threads", str(threads)]
+    _raea(cmd)
+    _label(job.run, job.method, job.demos, job.seed)
+    (job.run / DONE_MARKER).write_text(time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
 
 
 def _label(run: Path, method: str, demos: int, seed: int) -> None:
@@ -295,28 +327,24 @@ def _label(run: Path, method: str, demos: int, seed: int) -> None:
     write_run_config(run, cfg)
 
 
-def eval_stage(p: Preset, work: Path, runs: Sequence[tuple[str, str, int, int, Path]], workers: int) -> list:
-    """Evaluates every run on its task; finished cells are reused. Returns the cell results."""
-    from raea.eval.rollout import evaluate_policy
+def eval_group(p: Preset, work: Path, jobs: Sequence[Job], workers: int) -> list:
+    """Evaluates every run of a group on its own task, in one process pool; finished cells are reused."""
+    from raea.eval.rollout import evaluate_runs
 
-    cells: list = []
-    for _, task, _, _, run in runs:
-        result = evaluate_policy(
-            run,
-            [task],
-            out=work / "eval",
-            rollouts=p.rollouts,
-            seeds=(0,),
-            videos=1,
-            workers=workers,
-            max_steps=p.max_steps,
-        )
-        cells += result.cells
-    return cells
+    result = evaluate_runs(
+        [(j.run, [j.task]) for j in jobs],
+        out=work / "eval",
+        rollouts=p.rollouts,
+        seeds=(0,),
+        videos=1,
+        workers=workers,
+        max_steps=p.max_steps,
+    )
+    return list(result.cells)
 
 
 def run(cfg: ReproduceConfig) -> int:
-    """Runs every stage of the reproduction and writes the report; prints the main table."""
+    """Runs every stage of the reproduction, rewriting the report after each group; prints the main table."""
     from raea.eval.report import write_report
 
     p = cfg.resolved()
@@ -325,11 +353,27 @@ def run(cfg: ReproduceConfig) -> int:
     (work / "preset.json").write_text(json.dumps(asdict(p), indent=2))
     t0 = time.time()
     collect_stage(p, work, cfg.workers)
-    runs = train_stage(p, work)
-    cells = eval_stage(p, work, runs, cfg.workers)
-    report = write_report(
-        cells, p, work=work, out=cfg.report_dir, main_methods=p.methods, ablations=ABLATIONS
-    )
+    groups = plan(p, work)
+    cells: list = []
+    report = cfg.report_dir / "report.md"
+    for i, (label, jobs) in enumerate(groups):
+        print(f"\n[reproduce] group {i + 1}/{len(groups)}: {label} ({len(jobs)} runs)", file=sys.stderr)
+        for job in jobs:
+            train_job(p, work, job, cfg.train_threads)
+        cells += eval_group(p, work, jobs, cfg.workers)
+        progress = {
+            "groups_done": [g for g, _ in groups[: i + 1]],
+            "groups_left": [g for g, _ in groups[i + 1 :]],
+        }
+        report = write_report(
+            cells,
+            p,
+            work=work,
+            out=cfg.report_dir,
+            main_methods=p.methods,
+            ablations=ABLATIONS,
+            progress=progress,
+        )
     print(report.read_text())
     print(f"[reproduce] finished in {(time.time() - t0) / 60:.1f} min; report: {report}", file=sys.stderr)
     return 0

@@ -3,8 +3,11 @@
 Success is the environment's own success flag at any step within the step limit (500 in Meta-World);
 a rollout stops at its first success. Evaluation seeds are ``EVAL_SEED_BASE + seed_index * SEED_STRIDE +
 rollout_index``: never below ``EVAL_SEED_BASE``, so they are disjoint from every demonstration seed.
-Rollouts run in a process pool whose workers each load the policy once; each finished cell is written to
-disk atomically, and cells already on disk with the same parameters are skipped (resume).
+Rollouts of one or many policy runs (:func:`evaluate_runs`) run in one process pool whose workers load each
+policy lazily and keep the most recent ones; each finished cell is written to disk atomically, and cells
+already on disk with the same parameters are skipped (resume). Cameras are rendered only for the steps
+whose observation the policy reads (``needs_observation``, e.g. once per action chunk) or when a video is
+recorded; the results are the same as rendering every step.
 """
 
 from __future__ import annotations
@@ -13,8 +16,8 @@ import multiprocessing as mp
 import os
 import sys
 import time
-from collections import defaultdict
-from collections.abc import Sequence
+from collections import OrderedDict, defaultdict
+from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +32,7 @@ from raea.eval.policies import (
     RunConfig,
     check_leakage,
     load_policy,
+    needs_observation,
     policy_checksum,
     read_run_config,
 )
@@ -39,6 +43,15 @@ SEED_STRIDE = 100_000
 
 DEFAULT_VIDEO_CAMERAS = ("corner",)
 """Cameras recorded for a policy that sees none (the scripted expert)."""
+
+RENDER_MODES = ("lazy", "every")
+"""``"lazy"``: render only the observations the policy reads (or records); ``"every"``: after every step."""
+
+POLICIES_PER_WORKER = 2
+"""Loaded policies a worker keeps (the most recently used); jobs arrive grouped by run."""
+
+ENVS_PER_WORKER = 8
+"""Environments a worker keeps, one per (task, cameras, image size); the least recently used is closed."""
 
 
 def eval_env_seed(seed_index: int, rollout_index: int) -> int:
@@ -71,8 +84,14 @@ def run_episode(
     instruction: str,
     max_steps: int,
     video_cameras: Sequence[str] | None = None,
+    lazy_render: bool = True,
 ) -> RolloutOutcome:
     """Rolls ``policy`` out once in ``env`` (a ``MetaWorldEnv``) until first success or ``max_steps``.
+
+    With ``lazy_render`` (and no video), the env renders the reset observation, and after each action
+    renders the next observation only if the policy will read it (:func:`~raea.eval.policies.needs_observation`);
+    the other observations carry no images. Physics, actions and outcome are the same as rendering every
+    step. An env whose rendering is off on entry stays off; the env's render state is restored on exit.
 
     Args:
         policy: the policy; reset before the first step.
@@ -82,22 +101,31 @@ def run_episode(
         instruction: passed to the policy as ``observation["instruction"]``.
         max_steps: step limit.
         video_cameras: if given, the frames of these cameras are tiled and returned.
+        lazy_render: skip rendering the observations the policy does not read.
     """
     start = time.perf_counter()
     policy.reset()
-    obs = env.reset(seed=env_seed)
+    rendering = bool(getattr(env, "rendering", False))
+    lazy = lazy_render and rendering and not video_cameras and hasattr(env, "set_rendering")
     frames: list[np.ndarray] | None = [] if video_cameras else None
     success, steps = False, 0
-    for t in range(max_steps):
-        if frames is not None and video_cameras:
-            frames.append(tile_cameras(obs["images"], video_cameras))
-        action = np.asarray(
-            policy.select_action({**obs, "instruction": instruction, "task": task}), np.float32
-        )
-        obs, _reward, success, _info = env.step(action)
-        steps = t + 1
-        if success:
-            break
+    obs = env.reset(seed=env_seed)
+    try:
+        for t in range(max_steps):
+            if frames is not None and video_cameras:
+                frames.append(tile_cameras(obs["images"], video_cameras))
+            action = np.asarray(
+                policy.select_action({**obs, "instruction": instruction, "task": task}), np.float32
+            )
+            if lazy:
+                env.set_rendering(t + 1 < max_steps and needs_observation(policy))
+            obs, _reward, success, _info = env.step(action)
+            steps = t + 1
+            if success:
+                break
+    finally:
+        if lazy:
+            env.set_rendering(rendering)
     if frames is not None and video_cameras:
         frames.append(tile_cameras(obs["images"], video_cameras))
     return RolloutOutcome(bool(success), steps, time.perf_counter() - start, frames)
@@ -105,8 +133,14 @@ def run_episode(
 
 @dataclass(frozen=True)
 class RolloutJob:
-    """One rollout to run: which cell it fills, its seeds, its instruction and where its video goes."""
+    """One rollout to run: which policy run and cell it belongs to, its seeds, instruction and video path.
 
+    ``cameras`` and ``image_size`` come from the run's config (the cameras the policy sees).
+    """
+
+    run_dir: str
+    cameras: tuple[str, ...]
+    image_size: int
     cell: CellKey
     seed_index: int
     rollout_index: int
@@ -117,34 +151,49 @@ class RolloutJob:
 
 
 class _Worker:
-    """Per-process state: the policy (loaded once) and one environment per (task, cameras)."""
+    """Per-process state: the most recent policies (loaded on first use) and environments, both bounded."""
 
-    def __init__(self, run_dir: str, cameras: tuple[str, ...], image_size: int, max_steps: int) -> None:
-        self.policy = load_policy(run_dir)
-        self.cameras, self.image_size, self.max_steps = cameras, image_size, max_steps
-        self.envs: dict[tuple[str, tuple[str, ...]], Any] = {}
+    def __init__(self, max_steps: int, lazy_render: bool = True) -> None:
+        self.max_steps, self.lazy_render = max_steps, lazy_render
+        self.policies: OrderedDict[str, Policy] = OrderedDict()
+        self.envs: OrderedDict[tuple[str, tuple[str, ...], int], Any] = OrderedDict()
 
-    def env(self, task: str, cameras: tuple[str, ...]) -> Any:
+    def policy(self, run_dir: str) -> Policy:
+        if run_dir in self.policies:
+            self.policies.move_to_end(run_dir)
+            return self.policies[run_dir]
+        while len(self.policies) >= POLICIES_PER_WORKER:
+            self.policies.popitem(last=False)  # drop before loading: at most POLICIES_PER_WORKER in memory
+        policy = self.policies[run_dir] = load_policy(run_dir)
+        return policy
+
+    def env(self, task: str, cameras: tuple[str, ...], image_size: int) -> Any:
         from raea.sim.metaworld import MetaWorldEnv
 
-        key = (task, cameras)
-        if key not in self.envs:
-            cams = cameras or DEFAULT_VIDEO_CAMERAS
-            self.envs[key] = MetaWorldEnv(task, cameras=cams, size=self.image_size, render=bool(cameras))
-        return self.envs[key]
+        key = (task, cameras, image_size)
+        if key in self.envs:
+            self.envs.move_to_end(key)
+            return self.envs[key]
+        while len(self.envs) >= ENVS_PER_WORKER:
+            self.envs.popitem(last=False)[1].close()
+        cams = cameras or DEFAULT_VIDEO_CAMERAS
+        env = self.envs[key] = MetaWorldEnv(task, cameras=cams, size=image_size, render=bool(cameras))
+        return env
 
     def run(self, job: RolloutJob) -> RolloutRecord:
         record = job.video_path is not None
-        cams = self.cameras or (DEFAULT_VIDEO_CAMERAS if record else ())
-        env = self.env(job.cell.task, cams)
+        cams = job.cameras or (DEFAULT_VIDEO_CAMERAS if record else ())
+        policy = self.policy(job.run_dir)
+        env = self.env(job.cell.task, cams, job.image_size)
         ep = run_episode(
-            self.policy,
+            policy,
             env,
             job.cell.task,
             job.env_seed,
             job.instruction,
             self.max_steps,
             cams if record else None,
+            lazy_render=self.lazy_render,
         )
         if record and ep.frames:
             assert job.video_path is not None
@@ -164,37 +213,52 @@ class _Worker:
         for env in self.envs.values():
             env.close()
         self.envs.clear()
+        self.policies.clear()
 
 
 _WORKER: _Worker | None = None
 
 
-def _init_worker(run_dir: str, cameras: tuple[str, ...], image_size: int, max_steps: int) -> None:
-    """Pool initializer: one thread per worker (the pool already fills the cores), then load the policy once."""
+def _init_worker(max_steps: int, lazy_render: bool) -> None:
+    """Pool initializer: one thread per worker (the pool already fills the cores); policies load lazily."""
     global _WORKER
     os.environ["OMP_NUM_THREADS"] = "1"
-    _WORKER = _Worker(run_dir, cameras, image_size, max_steps)
+    _WORKER = _Worker(max_steps, lazy_render)
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
 
 
 def _run_job(job: RolloutJob) -> RolloutRecord:
     assert _WORKER is not None, "worker not initialised"
-    return _WORKER.run(job)
+    record = _WORKER.run(job)
+    if "torch" in sys.modules:  # a policy load may import torch after the initializer ran
+        sys.modules["torch"].set_num_threads(1)
+    return record
 
 
 @dataclass(frozen=True)
 class EvalRun:
-    """What :func:`evaluate_policy` did: every cell (reused or new) and how many rollouts it executed."""
+    """What :func:`evaluate_runs` did: every cell (reused or new) and how many rollouts it executed."""
 
     cells: tuple[CellResult, ...]
     executed_rollouts: int
     reused_cells: int
 
 
-def _jobs_for(key: CellKey, params: CellParams, out: Path, videos: int) -> list[RolloutJob]:
+@dataclass(frozen=True)
+class _RunPlan:
+    """One policy run of an evaluation: its config, cell parameters and tasks."""
+
+    run_dir: str
+    cfg: RunConfig
+    params: CellParams
+    tasks: tuple[str, ...]
+
+
+def _jobs_for(run: _RunPlan, key: CellKey, out: Path, videos: int) -> list[RolloutJob]:
     from raea.sim.metaworld import instructions
 
+    params = run.params
     texts = instructions(key.task)
     jobs = []
     for si, s in enumerate(params.seeds):
@@ -203,6 +267,9 @@ def _jobs_for(key: CellKey, params: CellParams, out: Path, videos: int) -> list[
             rel = f"videos/{key.suite}/{key.task}/{key.stem}__rollout-{s}-{r}.mp4" if n < videos else None
             jobs.append(
                 RolloutJob(
+                    run.run_dir,
+                    run.cfg.cameras,
+                    run.cfg.image_size,
                     key,
                     s,
                     r,
@@ -215,11 +282,16 @@ def _jobs_for(key: CellKey, params: CellParams, out: Path, videos: int) -> list[
     return jobs
 
 
-def _execute(jobs: list[RolloutJob], worker_args: tuple, workers: int, progress: bool):  # noqa: ANN202
-    """Yields (job, record) as rollouts finish; in-process for one worker, else a spawn process pool."""
+def _execute(
+    jobs: list[RolloutJob], max_steps: int, lazy_render: bool, workers: int, progress: bool
+) -> Iterator[tuple[RolloutJob, RolloutRecord]]:
+    """Yields (job, record) as rollouts finish; in-process for one worker, else one spawn process pool.
+
+    Jobs are submitted in order (grouped by run), so a worker rarely has to load a policy again.
+    """
     bar = tqdm(total=len(jobs), desc="rollouts", unit="ep", disable=not progress, file=sys.stderr)
     if workers == 1:
-        worker = _Worker(*worker_args)
+        worker = _Worker(max_steps, lazy_render)
         try:
             for job in jobs:
                 yield job, worker.run(job)
@@ -229,7 +301,10 @@ def _execute(jobs: list[RolloutJob], worker_args: tuple, workers: int, progress:
             bar.close()
         return
     pool = ProcessPoolExecutor(
-        workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=worker_args
+        workers,
+        mp_context=mp.get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(max_steps, lazy_render),
     )
     try:
         futures: dict[Future, RolloutJob] = {pool.submit(_run_job, j): j for j in jobs}
@@ -241,22 +316,107 @@ def _execute(jobs: list[RolloutJob], worker_args: tuple, workers: int, progress:
         bar.close()
 
 
-def _plan(
-    cfg: RunConfig, params: CellParams, tasks: Sequence[str], suite: str, out: Path, videos: int
-) -> tuple[list[CellResult], list[RolloutJob]]:
-    """Stored cells that can be reused, and the rollout jobs of every other cell."""
-    done: list[CellResult] = []
+def _plan_run(
+    run_dir: str | Path, tasks: Sequence[str], rollouts: int, seeds: Sequence[int], max_steps: int
+) -> _RunPlan:
+    """Reads a run's config, builds its cell parameters and runs the leakage guard for its tasks."""
+    cfg = read_run_config(run_dir)
+    params = CellParams(
+        rollouts, tuple(seeds), policy_checksum(run_dir), max_steps, cfg.cameras, cfg.image_size
+    )
+    env_seeds = [eval_env_seed(s, r) for s in params.seeds for r in range(rollouts)]
+    check_leakage(cfg, tasks, env_seeds)
+    return _RunPlan(str(run_dir), cfg, params, tuple(tasks))
+
+
+def evaluate_runs(
+    runs: Sequence[tuple[str | Path, Sequence[str]]],
+    *,
+    out: str | Path,
+    rollouts: int,
+    seeds: Sequence[int],
+    suite: str = "metaworld",
+    videos: int = 2,
+    workers: int = 2,
+    max_steps: int = 500,
+    progress: bool = True,
+    render: str = "lazy",
+) -> EvalRun:
+    """Evaluates several policy runs, each on its tasks, in one process pool; one cell per (run, task).
+
+    Every run is planned first (config, checksum, leakage guard, cells already on disk with the same
+    parameters are reused), then all remaining rollouts go to one pool, grouped by run. A cell is saved as
+    soon as its last rollout arrives, so an interrupted evaluation resumes from the finished cells.
+
+    Args:
+        runs: ``(RUN directory, tasks)`` pairs.
+        out: output folder (``cells/`` and ``videos/`` go under it).
+        rollouts: rollouts per evaluation seed index.
+        seeds: evaluation seed indices.
+        suite: suite label for the cell keys.
+        videos: rollouts per cell saved as mp4.
+        workers: processes (1 = in this process).
+        max_steps: step limit per rollout.
+        progress: show a tqdm bar.
+        render: ``"lazy"`` renders only the observations a policy reads (same results, faster);
+            ``"every"`` renders after every step (for measuring the difference).
+
+    Returns:
+        The cells in the order of ``runs``, then of each run's tasks.
+
+    Raises:
+        LeakageError: a policy's bank or demos hold one of its evaluated tasks or episodes (checked for
+            every run before any rollout).
+        ValueError: bad arguments, or two (run, task) pairs that fill the same cell.
+    """
+    if workers < 1 or videos < 0 or not runs or any(not tasks for _, tasks in runs):
+        raise ValueError(
+            f"need workers >= 1, videos >= 0 and some tasks for every run; got workers={workers}, "
+            f"videos={videos}, runs={[(str(r), list(t)) for r, t in runs]}"
+        )
+    if render not in RENDER_MODES:
+        raise ValueError(f"render must be one of {list(RENDER_MODES)}, got {render!r}")
+    out = Path(out)
+    plans = [_plan_run(run_dir, tasks, rollouts, seeds, max_steps) for run_dir, tasks in runs]
+    owner: dict[CellKey, _RunPlan] = {}
+    order: list[CellKey] = []
+    for plan in plans:
+        for task in plan.tasks:
+            key = CellKey(suite, task, plan.cfg.num_demos, plan.cfg.seed, plan.cfg.method)
+            if key in owner:
+                raise ValueError(
+                    f"runs {owner[key].run_dir!r} and {plan.run_dir!r} both fill cell {key.task}/{key.stem} "
+                    "(same task, method, num_demos and seed); give them distinct 'method' or 'seed' labels"
+                    if owner[key].run_dir != plan.run_dir
+                    else f"run {plan.run_dir!r} lists task {task!r} twice"
+                )
+            owner[key] = plan
+            order.append(key)
+    done: dict[CellKey, CellResult] = {}
     jobs: list[RolloutJob] = []
-    for task in tasks:
-        key = CellKey(suite, task, cfg.num_demos, cfg.seed, cfg.method)
-        stored, why = load_cell(out, key, params)
+    for key in order:
+        plan = owner[key]
+        stored, why = load_cell(out, key, plan.params)
         if stored is not None:
-            done.append(stored)
+            done[key] = stored
             continue
         if why != "missing":
             print(f"[eval] recomputing {key.task}/{key.stem}: {why}", file=sys.stderr)
-        jobs += _jobs_for(key, params, out, videos)
-    return done, jobs
+        jobs += _jobs_for(plan, key, out, videos)
+    reused = len(done)
+    pending: dict[CellKey, list[RolloutRecord]] = defaultdict(list)
+    expected = rollouts * len(tuple(seeds))
+    lazy = render == "lazy"
+    finished = _execute(jobs, max_steps, lazy, min(workers, len(jobs)), progress) if jobs else iter(())
+    for job, rec in finished:
+        pending[job.cell].append(rec)
+        if len(pending[job.cell]) == expected:
+            recs = tuple(sorted(pending.pop(job.cell), key=lambda r: (r.seed_index, r.rollout_index)))
+            plan = owner[job.cell]
+            result = CellResult(job.cell, plan.params, recs, plan.run_dir)
+            save_cell(out, result)
+            done[job.cell] = result
+    return EvalRun(tuple(done[k] for k in order), len(jobs), reused)
 
 
 def evaluate_policy(
@@ -271,8 +431,11 @@ def evaluate_policy(
     workers: int = 2,
     max_steps: int = 500,
     progress: bool = True,
+    render: str = "lazy",
 ) -> EvalRun:
     """Evaluates one policy run on ``tasks``: one cell per task, resuming from cells already on disk.
+
+    The one-run case of :func:`evaluate_runs`.
 
     Args:
         run_dir: the policy's RUN directory.
@@ -285,35 +448,21 @@ def evaluate_policy(
         workers: processes (1 = in this process).
         max_steps: step limit per rollout.
         progress: show a tqdm bar.
+        render: ``"lazy"`` (default) or ``"every"``; see :func:`evaluate_runs`.
 
     Raises:
         LeakageError: the policy's bank or demos hold an evaluated task or episode.
         ValueError: bad arguments.
     """
-    if workers < 1 or videos < 0 or not tasks:
-        raise ValueError(
-            f"need workers >= 1, videos >= 0 and some tasks; got workers={workers}, videos={videos}, tasks={list(tasks)}"
-        )
-    cfg = read_run_config(run_dir)
-    params = CellParams(
-        rollouts, tuple(seeds), policy_checksum(run_dir), max_steps, cfg.cameras, cfg.image_size
+    return evaluate_runs(
+        [(run_dir, tasks)],
+        out=out,
+        rollouts=rollouts,
+        seeds=seeds,
+        suite=suite,
+        videos=videos,
+        workers=workers,
+        max_steps=max_steps,
+        progress=progress,
+        render=render,
     )
-    env_seeds = [eval_env_seed(s, r) for s in params.seeds for r in range(rollouts)]
-    check_leakage(cfg, tasks, env_seeds)
-    out = Path(out)
-    done, jobs = _plan(cfg, params, tasks, suite, out, videos)
-    reused = len(done)
-    pending: dict[CellKey, list[RolloutRecord]] = defaultdict(list)
-    expected = rollouts * len(params.seeds)
-    worker_args = (str(run_dir), cfg.cameras, cfg.image_size, max_steps)
-    finished = _execute(jobs, worker_args, min(workers, len(jobs)), progress) if jobs else iter(())
-    for job, rec in finished:
-        pending[job.cell].append(rec)
-        if len(pending[job.cell]) == expected:
-            recs = tuple(sorted(pending.pop(job.cell), key=lambda r: (r.seed_index, r.rollout_index)))
-            result = CellResult(job.cell, params, recs, str(run_dir))
-            save_cell(out, result)
-            done.append(result)
-    order = {t: i for i, t in enumerate(tasks)}
-    cells = tuple(sorted(done, key=lambda c: order[c.key.task]))
-    return EvalRun(cells, len(jobs), reused)

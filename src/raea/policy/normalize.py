@@ -74,16 +74,36 @@ class Stats:
         )
 
 
-class Normalizer:
-    """Holds :class:`Stats` for ``("action" | "proprio", embodiment)`` and applies them."""
+RETRIEVED_KEY = "@retrieved"
+"""Key in stats.json of the stats that normalise retrieved fragments (not an embodiment name)."""
 
-    def __init__(self, stats: Mapping[str, Mapping[str, Stats]]) -> None:
-        """Args: stats: embodiment name -> {"action": Stats, "proprio": Stats}."""
-        for emb, per_kind in stats.items():
+
+class Normalizer:
+    """Holds :class:`Stats` for ``("action" | "proprio", embodiment)`` and applies them.
+
+    A normaliser may also carry separate stats for retrieved fragments (:meth:`retrieved`): the bank's
+    own statistics. A few target demos can hold a (near) constant dimension, e.g. the gripper command of
+    drawer-open is always -1; normalising other tasks' fragments with those stats (std floored at
+    ``STD_FLOOR``) would turn their gripper values into ±200. Each source is normalised with its own stats.
+    """
+
+    def __init__(
+        self,
+        stats: Mapping[str, Mapping[str, Stats]],
+        retrieved: Mapping[str, Mapping[str, Stats]] | None = None,
+    ) -> None:
+        """Args: stats: embodiment name -> {"action": Stats, "proprio": Stats}; retrieved: the same for
+        retrieved fragments (``None``: retrieved fragments use ``stats``)."""
+        for emb, per_kind in {**stats, **(retrieved or {})}.items():
             missing = [k for k in KINDS if k not in per_kind]
             if missing:
                 raise ValueError(f"normalisation stats for embodiment {emb!r} lack {missing}")
         self.stats: dict[str, dict[str, Stats]] = {e: dict(v) for e, v in stats.items()}
+        self.retrieved_stats = {e: dict(v) for e, v in retrieved.items()} if retrieved is not None else None
+
+    def retrieved(self) -> Normalizer:
+        """The normaliser of retrieved fragments: the bank's stats if this one carries them, else itself."""
+        return Normalizer(self.retrieved_stats) if self.retrieved_stats is not None else self
 
     @property
     def embodiments(self) -> list[str]:
@@ -140,15 +160,29 @@ class Normalizer:
         return mean.reshape(shape), std.reshape(shape)
 
     def to_dict(self) -> dict:
-        return {e: {k: s.to_dict() for k, s in per.items()} for e, per in sorted(self.stats.items())}
+        def dump(stats: Mapping[str, Mapping[str, Stats]]) -> dict:
+            return {e: {k: s.to_dict() for k, s in per.items()} for e, per in sorted(stats.items())}
+
+        out = dump(self.stats)
+        if self.retrieved_stats is not None:
+            out[RETRIEVED_KEY] = dump(self.retrieved_stats)
+        return out
 
     @classmethod
     def from_dict(cls, d: Mapping) -> Normalizer:
-        return cls({e: {k: Stats.from_dict(s) for k, s in per.items()} for e, per in d.items()})
+        def load(stats: Mapping) -> dict[str, dict[str, Stats]]:
+            return {e: {k: Stats.from_dict(s) for k, s in per.items()} for e, per in stats.items()}
+
+        main = {e: v for e, v in d.items() if e != RETRIEVED_KEY}
+        return cls(load(main), load(d[RETRIEVED_KEY]) if RETRIEVED_KEY in d else None)
 
     def merged(self, other: Normalizer) -> Normalizer:
-        """Union of two normalisers; ``self`` wins for embodiments both hold."""
-        return Normalizer({**other.stats, **self.stats})
+        """Union of two normalisers; ``self`` wins for embodiments both hold (retrieved stats likewise)."""
+        if self.retrieved_stats is None and other.retrieved_stats is None:
+            retrieved = None
+        else:
+            retrieved = {**other.retrieved().stats, **self.retrieved().stats}
+        return Normalizer({**other.stats, **self.stats}, retrieved)
 
     def save(self, path: str | Path) -> None:
         """Writes JSON atomically."""

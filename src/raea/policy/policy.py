@@ -142,6 +142,17 @@ class RAEAPolicy:
             self._last_instruction = instruction
         return self._queue.pop(0)
 
+    def needs_observation(self) -> bool:
+        """True iff the next :meth:`select_action` call reads ``observation["images"]``.
+
+        That is when the action queue is empty (after :meth:`reset` and every ``n_action_steps``
+        actions): a new chunk is predicted from the observation. A changed instruction also empties the
+        queue, but the policy cannot foresee it, so this answers for an unchanged instruction; a caller
+        that changes the instruction mid-episode must pass rendered images with it. The evaluation
+        harness renders the cameras only for the steps where this is True.
+        """
+        return not self._queue
+
     def _instruction_vector(self, instruction: str) -> np.ndarray:
         vec = self._instr_cache.get(instruction)
         if vec is None:
@@ -189,16 +200,24 @@ class RAEAPolicy:
         raw = self.normalizer.denormalize("action", np.where(amask, pred, 0.0), emb)
         return self.embodiment.unpad_action(raw).astype(np.float32)
 
+    @property
+    def query_mode(self) -> str:
+        """The retrieval query the run was trained with (config.json ``query``; older runs: ``"both"``).
+
+        ``"both"``: instruction + observation at an instruction's first frame, observation afterwards;
+        ``"text"``: the instruction at every prediction; ``"image"``: the observation at every prediction.
+        """
+        return str(self.meta.get("query", "both"))
+
     def _retrieve(self, instr: np.ndarray, obs: np.ndarray, first_frame: bool) -> dict[str, np.ndarray]:
-        from raea.train.data import gather_retrieved
+        from raea.train.data import gather_retrieved, query_inputs
 
         assert self.retriever is not None
-        query = self.retriever.query_vectors(
-            instr_vec=instr[None] if first_frame else None, obs_vec=obs[None]
-        )
+        inputs = query_inputs(self.query_mode, instr[None], obs[None], np.asarray([first_frame]))
+        query = self.retriever.query_vectors(**inputs)
         _, ids = self.retriever.retrieve(query, include=self.include, exclude=self.exclude)
         self.last_retrieved = ids[0]
-        return gather_retrieved(self.retriever.bank, ids, self.normalizer, self.embodiment.name)
+        return gather_retrieved(self.retriever.bank, ids, self.normalizer.retrieved(), self.embodiment.name)
 
     # ------------------------------------------------------------------------------------------------
     # persistence
@@ -246,6 +265,10 @@ class RAEAPolicy:
             raise ValueError(f"{folder}: the policy was trained with encoders {saved}, but got {mine}")
         retriever = None
         if generator.config.retrieval:
+            from raea.policy.configuration_raea import _choice
+            from raea.train.data import QUERY_MODES
+
+            _choice(f"{Path(folder) / CONFIG_FILE}: query", str(meta.get("query", "both")), QUERY_MODES)
             retriever = _open_retriever(folder, meta, bank, encoder)
         return cls(
             generator,

@@ -4,6 +4,7 @@ Example::
 
     raea train --demos data/mw-5tasks-25 --bank banks/mw-others --out runs/raea-s0 --steps 2000
     raea train --demos data/mw-5tasks-25 --k 0 --out runs/bc-s0          # retrieval off: plain BC
+    raea train --demos data/mw-5tasks-25 --bank banks/mw-others --out runs/text-s0 --query text --diversity 1
 
 RUN ends up holding ``model.safetensors``, ``config.json`` and ``stats.json`` (loadable with
 ``RAEAPolicy.from_pretrained(RUN)`` and ``raea eval --policy RUN``), ``train_summary.json``,
@@ -25,7 +26,14 @@ from raea.atomic import write_json_atomic
 from raea.policy.configuration_raea import CROSS_ATTENTION_CHOICES, STATUS_CHOICES, RAEAConfig, _choice
 from raea.policy.modeling_raea import RAEAGenerator, param_count
 from raea.policy.policy import CONFIG_FILE, STATS_FILE, bank_identity, save_generator
-from raea.train.data import DemoBatchSource, cache_features, dataset_fingerprint, demo_normalizer
+from raea.train.data import (
+    QUERY_MODES,
+    DemoBatchSource,
+    cache_features,
+    dataset_fingerprint,
+    demo_normalizer,
+    validation_mse,
+)
 from raea.train.trainer import TrainConfig, Trainer, get_preset
 
 DEFAULT_STEPS = 2000
@@ -47,6 +55,12 @@ class TrainCmd:
         chunk: H, actions predicted per step (1 = the paper's single action).
         cross_attention: "standard" (Q from the main branch) or "literal" (Q from retrieved tokens, Eq. 1-2).
         status: retrieved status information: "all", "no_proprio" or "no_action_proprio".
+        query: retrieval query: "both" (instruction + observation at the first frame, then observation;
+            the paper's), "text" (the instruction at every step) or "image" (the observation at every step).
+        diversity: the retriever's diversity threshold (paper: 0.9); a value >= 1 turns the rule off.
+        val_demos: held-out demonstrations of the same tasks; after training, the action-chunk MSE on them
+            (no query dropout) goes into train_summary.json as ``val_mse``. Choose settings on this, never
+            on evaluation rollouts.
         batch_size: samples per step.
         d_model: generator width.
         lr: overrides the preset's learning rate.
@@ -67,6 +81,9 @@ class TrainCmd:
     chunk: int = 4
     cross_attention: str = "standard"
     status: str = "all"
+    query: str = "both"
+    diversity: float = 0.9
+    val_demos: Path | None = None
     batch_size: int = 32
     d_model: int = 64
     lr: float | None = None
@@ -80,18 +97,28 @@ class TrainCmd:
         get_preset(self.preset)
         _choice("--cross-attention", self.cross_attention, CROSS_ATTENTION_CHOICES)
         _choice("--status", self.status, STATUS_CHOICES)
+        _choice("--query", self.query, QUERY_MODES)
+        if not self.diversity >= -1.0:  # NaN fails too
+            raise ValueError(f"--diversity must be >= -1 (>= 1 turns the rule off), got {self.diversity}")
         if self.k < 0:
             raise ValueError(f"--k must be >= 0, got {self.k}")
         if self.steps is not None and self.steps < 1:
             raise ValueError(f"--steps must be >= 1, got {self.steps}")
         if not self.demos.exists():
             raise FileNotFoundError(f"--demos {str(self.demos)!r} does not exist")
+        if self.val_demos is not None and not self.val_demos.exists():
+            raise FileNotFoundError(f"--val-demos {str(self.val_demos)!r} does not exist")
         if self.bank is not None and self.k > 0 and not self.bank.exists():
             raise FileNotFoundError(f"--bank {str(self.bank)!r} does not exist")
 
     @property
     def retrieval(self) -> bool:
         return self.bank is not None and self.k > 0
+
+    @property
+    def diversity_threshold(self) -> float | None:
+        """``--diversity`` as a ``RetrieverConfig.diversity_threshold``: ``None`` (rule off) when >= 1."""
+        return None if self.diversity >= 1.0 else float(self.diversity)
 
 
 def _image_hw(dataset: Any, camera: str) -> list[int]:
@@ -144,6 +171,7 @@ def _run_meta(
         "encoder_identity": json.loads(json.dumps(encoder.identity())),
         "embodiment": dataset.embodiment.to_dict(),
         "retriever": {k: v for k, v in asdict(rcfg).items() if k != "k"},
+        "query": cmd.query,
         "n_action_steps": cmd.chunk,
         "seed": cmd.seed,
         "train": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cmd).items()},
@@ -165,9 +193,9 @@ def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
     features = cache_features(dataset, encoder, cameras, Path(cache), progress=cmd.progress)
     config = _generator_config(cmd, features, bank, cameras)
     normalizer = demo_normalizer(features, bank)
-    rcfg = RetrieverConfig(k=max(config.k, 1))
+    rcfg = RetrieverConfig(k=max(config.k, 1), diversity_threshold=cmd.diversity_threshold)
     retriever = Retriever(bank, encoder, rcfg) if bank is not None else None
-    source = DemoBatchSource(features, config, normalizer, retriever, seed=cmd.seed)
+    source = DemoBatchSource(features, config, normalizer, retriever, seed=cmd.seed, query=cmd.query)
     meta = _run_meta(cmd, dataset, cameras, features, bank, encoder, rcfg)
     t_features = time.perf_counter() - t0
     torch.manual_seed(cmd.seed)
@@ -191,8 +219,27 @@ def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
 
     result = Trainer(generator, source, tc, cmd.out, write_extra=write_extra).train()
     save_generator(cmd.out, generator, normalizer, meta)
+    val = {}
+    if cmd.val_demos is not None:
+        val_ds = LeRobotDataset(cmd.val_demos)
+        val_features = cache_features(val_ds, encoder, cameras, Path(cache), progress=cmd.progress)
+        seeds = [
+            {(m["task"], m["seed"]) for m in map(d.episode_meta, range(len(d))) if m.get("seed") is not None}
+            for d in (dataset, val_ds)
+        ]
+        leaked = sorted(seeds[0] & seeds[1], key=str)
+        if leaked:
+            raise ValueError(
+                f"--val-demos shares (task, seed) episode(s) {leaked[:5]} with --demos; hold them out"
+            )
+        val_source = DemoBatchSource(
+            val_features, config, normalizer, retriever, seed=cmd.seed, query=cmd.query, training=False
+        )
+        val = validation_mse(generator, val_source)
+        print(f"validation: action-chunk MSE {val['val_mse']:.4f} on {int(val['val_samples'])} samples")
     summary = {
         **result,
+        **val,
         "samples": len(source),
         "episodes": len(features),
         "params": param_count(generator),

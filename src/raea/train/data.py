@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,7 +31,7 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from raea.atomic import save_npz_atomic
-from raea.policy.configuration_raea import RAEAConfig
+from raea.policy.configuration_raea import RAEAConfig, _choice
 from raea.policy.normalize import Normalizer, compute_normalizer
 from raea.schema import MAX_DIM
 
@@ -216,8 +217,27 @@ def cache_features(
     return out
 
 
+def _bank_groups(bank: Any) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
+    pay = bank.payload(np.arange(len(bank)))
+    groups = {}
+    for emb in sorted(set(pay["embodiment"].tolist())):
+        rows = pay["embodiment"] == emb
+        steps = pay["step_mask"][rows]  # (n, L)
+        groups[emb] = {
+            "action": (pay["actions"][rows][steps], pay["action_mask"][rows][0]),
+            "proprio": (pay["proprio"][rows][steps], pay["proprio_mask"][rows][0]),
+        }
+    return groups
+
+
 def demo_normalizer(features: list[EpisodeFeatures], bank: Any | None = None) -> Normalizer:
-    """Per-embodiment stats: the demos' embodiments from the demos, the bank's others from its payload."""
+    """Per-embodiment stats of the demos; with a bank, the bank's own stats for retrieved fragments.
+
+    The demos' stats normalise the policy's targets and its own proprioception (embodiments only the bank
+    holds take the bank's stats); retrieved fragments are normalised with the bank's stats
+    (:meth:`Normalizer.retrieved`), so a dimension that is constant in a few demos cannot blow up the
+    retrieved actions of other tasks.
+    """
     groups: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
     for emb in sorted({f.embodiment for f in features}):
         eps = [f for f in features if f.embodiment == emb]
@@ -225,16 +245,11 @@ def demo_normalizer(features: list[EpisodeFeatures], bank: Any | None = None) ->
             "action": (np.concatenate([f.actions for f in eps]), eps[0].action_mask),
             "proprio": (np.concatenate([f.proprio for f in eps]), eps[0].proprio_mask),
         }
-    if bank is not None and len(bank):
-        pay = bank.payload(np.arange(len(bank)))
-        for emb in sorted(set(pay["embodiment"].tolist()) - set(groups)):
-            rows = pay["embodiment"] == emb
-            steps = pay["step_mask"][rows]  # (n, L)
-            groups[emb] = {
-                "action": (pay["actions"][rows][steps], pay["action_mask"][rows][0]),
-                "proprio": (pay["proprio"][rows][steps], pay["proprio_mask"][rows][0]),
-            }
-    return compute_normalizer(groups)
+    if bank is None or not len(bank):
+        return compute_normalizer(groups)
+    in_bank = _bank_groups(bank)
+    main = compute_normalizer({**in_bank, **groups})
+    return Normalizer(main.stats, compute_normalizer({**groups, **in_bank}).stats)
 
 
 def gather_retrieved(
@@ -259,13 +274,54 @@ def gather_retrieved(
     return out
 
 
+QUERY_MODES: tuple[str, ...] = ("both", "text", "image")
+"""Retrieval-query modalities (``raea train --query``): ``both`` = instruction + observation at an
+episode's first frame, observation only afterwards (paper §3.2); ``text`` = the instruction at every step;
+``image`` = the observation at every step."""
+
+
+def query_inputs(
+    mode: str, instr: np.ndarray, obs: np.ndarray, first_frame: np.ndarray
+) -> dict[str, np.ndarray]:
+    """The retriever's raw query features for a batch of steps (training and inference share it).
+
+    Args:
+        mode: one of :data:`QUERY_MODES`.
+        instr: ``(B, 384)`` instruction vectors.
+        obs: ``(B, 1280)`` pooled observation vectors (mean over cameras).
+        first_frame: ``(B,)`` bool, the step is an episode's (or an instruction's) first frame.
+
+    Returns:
+        ``{"instr_vec": ..., "obs_vec": ...}`` for :meth:`raea.bank.Retriever.retrieve` /
+        ``query_vectors``; a modality absent from every row is left out, absent rows are all-zero.
+
+    Raises:
+        ValueError: ``mode`` is not one of :data:`QUERY_MODES`.
+    """
+    _choice("query", mode, QUERY_MODES)
+    if mode == "text":
+        return {"instr_vec": np.asarray(instr, np.float32)}
+    if mode == "image":
+        return {"obs_vec": np.asarray(obs, np.float32)}
+    first = np.asarray(first_frame, bool).reshape(-1)
+    out: dict[str, np.ndarray] = {}
+    if first.any():
+        out["instr_vec"] = np.where(first[:, None], instr, 0.0).astype(np.float32)
+    out["obs_vec"] = np.asarray(obs, np.float32)
+    return out
+
+
 class DemoBatchSource:
     """Training batches from cached demo features, with per-epoch retrieval (a pure function of step).
 
     Samples are every ``(episode, t)``; the target is the chunk ``a_t..a_{t+H-1}`` (steps past the episode
-    end masked). Retrieval query (paper §3.2): instruction + observation at an episode's first frame,
-    observation only afterwards; query dropout in training; the sample's own episode is excluded. The
-    retrieval of all samples is recomputed once per epoch (one batched call per episode).
+    end masked). Retrieval query (paper §3.2, ``query="both"``): instruction + observation at an episode's
+    first frame, observation only afterwards; ``"text"`` / ``"image"``: the instruction / the observation
+    at every step (:func:`query_inputs`); query dropout in training; the sample's own episode is excluded.
+    The retrieval of all samples is recomputed once per epoch (one batched call per episode).
+
+    Raises:
+        ValueError: ``config.k > 0`` without a retriever, or ``query`` not in :data:`QUERY_MODES`.
     """
 
     def __init__(
@@ -275,11 +331,14 @@ class DemoBatchSource:
         normalizer: Normalizer,
         retriever: Any | None = None,
         seed: int = 0,
+        query: str = "both",
+        training: bool = True,
     ) -> None:
         if config.retrieval and retriever is None:
             raise ValueError(f"config.k={config.k} needs a retriever (a bank); pass k=0 for plain BC")
+        _choice("query", query, QUERY_MODES)
         self.features, self.config, self.normalizer = features, config, normalizer
-        self.retriever, self.seed = retriever, seed
+        self.retriever, self.seed, self.query, self.training = retriever, seed, query, training
         self.index = np.asarray([(e, t) for e, f in enumerate(features) for t in range(f.length)], np.int64)
         self._epoch: tuple[int, np.ndarray, np.ndarray] | None = None  # (epoch, paraphrase, ids)
 
@@ -300,11 +359,10 @@ class DemoBatchSource:
                 rows = np.flatnonzero(self.index[:, 0] == e)
                 t = self.index[rows, 1]
                 obs = f.pooled[t].mean(axis=1)  # (n, 1280)
-                instr = np.where((t == 0)[:, None], f.instr[para[rows]], 0.0).astype(np.float32)
                 _, ids[rows] = self.retriever.retrieve(
-                    {"instr_vec": instr, "obs_vec": obs},
+                    query_inputs(self.query, f.instr[para[rows]], obs, t == 0),
                     exclude=Filter(episodes=frozenset({f.episode_id})),
-                    training=True,
+                    training=self.training,
                     rng=rng,
                 )
         self._epoch = (epoch, para, ids)
@@ -312,10 +370,19 @@ class DemoBatchSource:
 
     def batch(self, step: int, batch_size: int) -> dict[str, Tensor]:
         """The batch of ``step``: samples drawn with a ``(seed, step)`` generator."""
-        c, H = self.config, self.config.chunk
         per_epoch = max(1, len(self.index) // batch_size)
         para, ids = self._epoch_state(step // per_epoch)
         pick = np.random.default_rng([self.seed, step]).integers(0, len(self.index), batch_size)
+        return self._gather(pick, para, ids)
+
+    def batches_in_order(self, batch_size: int) -> Iterator[dict[str, Tensor]]:
+        """Every sample once, in order, with epoch 0's paraphrases and retrieval (validation)."""
+        para, ids = self._epoch_state(0)
+        for lo in range(0, len(self.index), batch_size):
+            yield self._gather(np.arange(lo, min(lo + batch_size, len(self.index))), para, ids)
+
+    def _gather(self, pick: np.ndarray, para: np.ndarray, ids: np.ndarray) -> dict[str, Tensor]:
+        c, H = self.config, self.config.chunk
         cols: dict[str, list[np.ndarray]] = {
             k: [] for k in ("obs_tokens", "instr_vec", "proprio", "action", "steps")
         }
@@ -340,5 +407,30 @@ class DemoBatchSource:
         }
         if c.retrieval:
             assert self.retriever is not None
-            out.update(gather_retrieved(self.retriever.bank, ids[pick], self.normalizer, fs[0].embodiment))
+            out.update(
+                gather_retrieved(
+                    self.retriever.bank, ids[pick], self.normalizer.retrieved(), fs[0].embodiment
+                )
+            )
         return {key: torch.from_numpy(np.ascontiguousarray(v)) for key, v in out.items()}
+
+
+@torch.no_grad()
+def validation_mse(generator: Any, source: DemoBatchSource, batch_size: int = 64) -> dict[str, float]:
+    """Masked MSE of the normalised action chunk over every sample of ``source`` (one pass, in order).
+
+    ``source`` should be built with ``training=False`` (no query dropout) on held-out demonstrations; the
+    generator is put in eval mode for the pass and restored after. Returns ``{"val_mse", "val_samples"}``.
+    """
+    was_training = generator.training
+    generator.eval()
+    total, count = 0.0, 0.0
+    try:
+        for batch in source.batches_in_order(batch_size):
+            pred = generator.predict(batch)
+            mask = batch["action_mask"][:, None, :] & batch["action_step_mask"][:, :, None]
+            total += float(((pred - batch["action"]) ** 2 * mask).sum())
+            count += float(mask.sum())
+    finally:
+        generator.train(was_training)
+    return {"val_mse": total / max(count, 1.0), "val_samples": float(len(source))}

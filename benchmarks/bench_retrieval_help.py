@@ -1,0 +1,241 @@
+"""Why does (or doesn't) retrieval help on Meta-World? The measurements behind issue 5's answer.
+
+Two subcommands, both on held-out demonstrations of the evaluated tasks (collected with their own seed
+base, disjoint from the training demos and far below the evaluation seeds; never evaluation rollouts):
+
+``content``: what the retrieved fragments carry, without any training. For every frame of the held-out
+demos, the bank is queried as the policy would (query modes both / text / image, diversity rule 0.9 or
+off) and the retrieved fragments' first H actions are compared with the frame's true next H actions
+(MSE in raw action units, Meta-World actions lie in [-1, 1]). References: random bank fragments, the
+training demos' mean action, and the nearest same-task frame of the training demos by image feature
+(what a same-task memory could offer). Also: which bank tasks are retrieved.
+
+``variants``: trains BC (k = 0) and RAEA variants on the training demos of each task with
+``raea train --val-demos`` and tabulates the held-out action-chunk MSE. Variants: ``--diversity``,
+``--query``, and a "same-task bank" (the bank is the task's own larger demo set; own episode excluded in
+training), which tells whether the fusion can use relevant fragments when they exist.
+
+    .venv/bin/python benchmarks/bench_retrieval_help.py content --work out/reproduce-metaworld-paper \\
+        --val out/val --out benchmarks/results/retrieval_help_content.json
+    .venv/bin/python benchmarks/bench_retrieval_help.py variants --work out/reproduce-metaworld-paper \\
+        --val out/val --tasks assembly-v3,bin-picking-v3,hammer-v3 --steps 2000 \\
+        --out benchmarks/results/retrieval_help_variants.json
+
+``--val DIR`` holds one LeRobot dataset per task (``DIR/<task>``), e.g. made with
+``raea collect metaworld --tasks hammer-v3 --episodes 10 --seed 2 --out out/val/hammer-v3 ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+TASKS = "assembly-v3,bin-picking-v3,button-press-topdown-v3,drawer-open-v3,hammer-v3"
+CAMERAS = ["corner", "topview"]
+
+
+def _features(path: Path, encoder: Any) -> list:
+    from raea.datasets.lerobot import LeRobotDataset
+    from raea.encoders import default_cache_dir
+    from raea.train.data import cache_features
+
+    return cache_features(
+        LeRobotDataset(path), encoder, CAMERAS, default_cache_dir() / "features", progress=False
+    )
+
+
+def _future(actions: np.ndarray, t: np.ndarray, H: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(n, H, 9)`` actions ``a_t..a_{t+H-1}`` and their ``(n, H)`` in-episode mask."""
+    span = t[:, None] + np.arange(H)[None]
+    return actions[np.clip(span, 0, len(actions) - 1)], span < len(actions)
+
+
+def _err(
+    pred: np.ndarray, pmask: np.ndarray, true: np.ndarray, tmask: np.ndarray, dims: np.ndarray
+) -> np.ndarray:
+    """Per-row masked MSE between ``(n, H, 9)`` chunks over valid steps of both and the action dims."""
+    m = (pmask & tmask)[..., None] & dims[None, None]
+    return ((pred - true) ** 2 * m).sum(axis=(1, 2)) / np.maximum(m.sum(axis=(1, 2)), 1)
+
+
+def content(args: argparse.Namespace) -> dict:
+    from raea.bank import MemoryBank, Retriever, RetrieverConfig
+    from raea.encoders import load_encoders
+    from raea.train.data import query_inputs
+
+    work = Path(args.work)
+    bank = MemoryBank.open(work / "bank")
+    ident = bank.manifest["encoder"]
+    enc = load_encoders(("text", "image"), dim=int(ident["dim"]), seed=int(ident["seed"]))
+    H, k = args.chunk, args.k
+    pay_all = bank.payload(np.arange(len(bank)))
+    rng = np.random.default_rng(0)
+    results = []
+    for task in args.tasks.split(","):
+        train = _features(work / "demos" / f"{task}-{args.demos}", enc)
+        val = _features(Path(args.val) / task, enc)
+        dims = train[0].action_mask
+        mean_action = np.concatenate([f.actions for f in train]).mean(axis=0)
+        bank_actions = pay_all["actions"]
+        # same-task nearest neighbour by pooled image feature over the training demos
+        tr_obs = np.concatenate([f.pooled.mean(axis=1) for f in train])
+        tr_obs /= np.linalg.norm(tr_obs, axis=1, keepdims=True)
+        tr_idx = np.concatenate(
+            [np.stack([np.full(f.length, e), np.arange(f.length)], 1) for e, f in enumerate(train)]
+        )
+        row: dict[str, Any] = {"task": task, "val_frames": int(sum(f.length for f in val))}
+        errs: dict[str, list[np.ndarray]] = {"train_mean": [], "random": [], "same_task_nn": []}
+        tasks_seen: dict[str, Counter] = {}
+        for f in val:
+            t = np.arange(f.length)
+            true, tmask = _future(f.actions, t, H)
+            errs["train_mean"].append(
+                _err(np.broadcast_to(mean_action, true.shape), tmask, true, tmask, dims)
+            )
+            ids = rng.integers(0, len(bank), (f.length, k))
+            rnd = bank_actions[ids][:, :, :H]
+            rmask = pay_all["step_mask"][ids][:, :, :H]
+            errs["random"].append(
+                np.mean([_err(rnd[:, i], rmask[:, i], true, tmask, dims) for i in range(k)], axis=0)
+            )
+            obs = f.pooled.mean(axis=1)
+            nn = np.argmax((obs / np.linalg.norm(obs, axis=1, keepdims=True)) @ tr_obs.T, axis=1)
+            nn_chunks = [_future(train[e].actions, np.array([s]), H) for e, s in tr_idx[nn]]
+            nn_pred, nn_mask = np.stack([c[0][0] for c in nn_chunks]), np.stack([c[1][0] for c in nn_chunks])
+            errs["same_task_nn"].append(_err(nn_pred, nn_mask, true, tmask, dims))
+            instr = np.repeat(f.instr[:1], f.length, axis=0)
+            for mode in ("both", "text", "image"):
+                for thr in (0.9, None):
+                    name = f"retrieved_{mode}_div{thr if thr is not None else 'off'}"
+                    retr = Retriever(bank, enc, RetrieverConfig(k=k, diversity_threshold=thr))
+                    _, rid = retr.retrieve(query_inputs(mode, instr, obs, t == 0))
+                    pay = bank.payload(rid)
+                    acts = pay["actions"]
+                    smask = pay["step_mask"] & pay["valid"][..., None]
+                    per = np.stack(
+                        [_err(acts[:, i, :H], smask[:, i, :H], true, tmask, dims) for i in range(k)], 1
+                    )
+                    errs.setdefault(name + "_mean_of_k", []).append(per.mean(axis=1))
+                    errs.setdefault(name + "_best_of_k", []).append(per.min(axis=1))
+                    tasks_seen.setdefault(name, Counter()).update(pay["task"][pay["valid"]].tolist())
+        row["mse"] = {name: float(np.concatenate(v).mean()) for name, v in errs.items()}
+        row["top_retrieved_tasks"] = {
+            name: [(t, round(n / sum(c.values()), 3)) for t, n in c.most_common(3)]
+            for name, c in tasks_seen.items()
+        }
+        results.append(row)
+        print(
+            f"{task}: " + ", ".join(f"{n}={v:.3f}" for n, v in row["mse"].items() if "best" not in n),
+            flush=True,
+        )
+    return {
+        "bank_fragments": len(bank),
+        "bank_tasks": len(bank.manifest.get("tasks", [])),
+        "chunk": H,
+        "k": k,
+        "tasks": results,
+    }
+
+
+VARIANTS: dict[str, list[str]] = {
+    # name -> raea train arguments besides --demos/--out/--seed/--steps/--val-demos; "{bank}" / "{same}" filled in
+    "bc": ["--k", "0"],
+    "raea": ["--bank", "{bank}"],
+    "raea-div-off": ["--bank", "{bank}", "--diversity", "1"],
+    "raea-query-text": ["--bank", "{bank}", "--query", "text"],
+    "raea-query-image": ["--bank", "{bank}", "--query", "image"],
+    "raea-same-task-bank": ["--bank", "{same}", "--diversity", "1"],
+}
+
+
+def variants(args: argparse.Namespace) -> dict:
+    from raea.cli import main
+
+    work, out_root = Path(args.work), Path(args.runs)
+    names = args.variants.split(",")
+    unknown = sorted(set(names) - set(VARIANTS))
+    if unknown:
+        raise SystemExit(f"unknown variant(s) {unknown}; known: {sorted(VARIANTS)}")
+    rows = []
+    for task in args.tasks.split(","):
+        same = out_root / "banks" / f"{task}-{args.same_task_demos}"
+        if "raea-same-task-bank" in names and not (same / "manifest.json").exists():
+            src = work / "demos" / f"{task}-{args.same_task_demos}"
+            assert main(["bank", "build", "--source", str(src), "--out", str(same)]) == 0
+        for name in names:
+            run = out_root / name / f"{task}-{args.demos}-seed{args.seed}"
+            summary = run / "train_summary.json"
+            if not summary.exists():
+                cmd = ["train", *(a.format(bank=work / "bank", same=same) for a in VARIANTS[name])]
+                cmd += ["--demos", str(work / "demos" / f"{task}-{args.demos}"), "--out", str(run)]
+                cmd += ["--seed", str(args.seed), "--steps", str(args.steps), "--threads", str(args.threads)]
+                cmd += ["--val-demos", str(Path(args.val) / task), "--no-progress"]
+                assert main(cmd) == 0, f"training {name} on {task} failed"
+            s = json.loads(summary.read_text())
+            rows.append(
+                {
+                    "task": task,
+                    "variant": name,
+                    "val_mse": s["val_mse"],
+                    "train_loss": s.get("loss"),
+                    "seconds": s.get("total_seconds"),
+                }
+            )
+            print(f"{task} {name}: val_mse {s['val_mse']:.4f}", flush=True)
+    table = {}
+    for name in names:
+        vals = [r["val_mse"] for r in rows if r["variant"] == name]
+        table[name] = {
+            "mean_val_mse": float(np.mean(vals)),
+            "per_task": {r["task"]: r["val_mse"] for r in rows if r["variant"] == name},
+        }
+    return {"demos": args.demos, "seed": args.seed, "steps": args.steps, "rows": rows, "summary": table}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    for name in ("content", "variants"):
+        p = sub.add_parser(name)
+        p.add_argument("--work", required=True, help="a reproduce work folder (demos/ and bank/)")
+        p.add_argument("--val", required=True, help="folder with one held-out LeRobot dataset per task")
+        p.add_argument("--tasks", default=TASKS)
+        p.add_argument("--demos", type=int, default=10)
+        p.add_argument("--out", required=True)
+    c = sub.choices["content"]
+    c.add_argument("--k", type=int, default=4)
+    c.add_argument("--chunk", type=int, default=4)
+    v = sub.choices["variants"]
+    v.add_argument("--variants", default=",".join(VARIANTS))
+    v.add_argument("--runs", default="out/retrieval-help", help="where the variant runs go")
+    v.add_argument("--steps", type=int, default=2000)
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--threads", type=int, default=1)
+    v.add_argument("--same-task-demos", type=int, default=25)
+    args = ap.parse_args()
+    t0 = time.time()
+    load = os.getloadavg()
+    result = content(args) if args.cmd == "content" else variants(args)
+    report = {
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, no GPU",
+        "command": "benchmarks/bench_retrieval_help.py " + " ".join(os.sys.argv[1:]),
+        "load_average_before": load,
+        "load_average_after": os.getloadavg(),
+        "seconds": time.time() - t0,
+        **result,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(report, indent=1))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

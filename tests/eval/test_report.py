@@ -1,0 +1,69 @@
+"""The report's verdict compares methods on the cells both have, and says when it is partial."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from raea.eval.cells import CellKey, CellParams, CellResult, RolloutRecord
+from raea.eval.report import write_report
+from raea.eval.reproduce import ABLATIONS, PRESETS
+
+
+def _cell(method: str, task: str, seed: int, successes: int, n: int = 10, demos: int = 10) -> CellResult:
+    params = CellParams(n, (0,), "x", 500, ("corner",), 64)
+    recs = tuple(RolloutRecord(0, r, 1_000_000_000 + r, r < successes, 10, "go", 0.1, None) for r in range(n))
+    return CellResult(CellKey("metaworld", task, demos, seed, method), params, recs, "run")
+
+
+def _report(tmp_path: Path, cells: list[CellResult], progress=None) -> str:
+    preset = PRESETS["pilot"]
+    out = tmp_path / "report"
+    path = write_report(
+        cells,
+        preset,
+        work=tmp_path,
+        out=out,
+        main_methods=("raea", "bc"),
+        ablations=ABLATIONS,
+        progress=progress,
+    )
+    return path.read_text()
+
+
+def test_verdict_pairs_cells_by_task_and_seed(tmp_path):
+    # bc has an extra seed (1) that raea lacks: it must not enter the comparison
+    cells = [
+        _cell("raea", "drawer-open-v3", 0, 9),
+        _cell("bc", "drawer-open-v3", 0, 5),
+        _cell("bc", "drawer-open-v3", 1, 0),
+    ]
+    text = _report(tmp_path, cells)
+    line = next(ln for ln in text.splitlines() if ln.startswith("- 10 demos, RAEA vs bc"))
+    assert "1 task×seed cells, seeds 0" in line
+    assert "90.0%" in line and "50.0%" in line and "+40.0 points" in line
+
+
+def test_per_seed_difference_with_two_seeds(tmp_path):
+    cells = [
+        _cell("raea", "hammer-v3", 0, 8),
+        _cell("bc", "hammer-v3", 0, 6),
+        _cell("raea", "hammer-v3", 1, 6),
+        _cell("bc", "hammer-v3", 1, 6),
+    ]
+    text = _report(tmp_path, cells)
+    assert "per-seed difference +10.0 ± 14.1" in text  # sample std of (+20, 0)
+
+
+def test_partial_report_says_what_is_left(tmp_path):
+    cells = [_cell("raea", "hammer-v3", 0, 8), _cell("bc", "hammer-v3", 0, 6)]
+    text = _report(
+        tmp_path, cells, {"groups_done": ["seed 0, 10 demos"], "groups_left": ["seed 1, 10 demos"]}
+    )
+    assert "This report is partial: 1 of 2 groups" in text and "seed 1, 10 demos" in text
+    assert "partial" not in _report(tmp_path, cells, {"groups_done": ["a"], "groups_left": []})
+
+
+def test_modality_ablation_table_appears(tmp_path):
+    cells = [_cell("raea", "hammer-v3", 0, 8), _cell("raea-query-text", "hammer-v3", 0, 3)]
+    text = _report(tmp_path, cells)
+    assert "retrieval-query modality (paper Table 2" in text and "| raea-query-text |" in text

@@ -1,0 +1,70 @@
+"""`raea train --val-demos`: held-out action-chunk MSE, known answer, and refusal of shared episodes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from train_synth import CAMS, EMB, build_toy_bank, fake_encoder, make_episode, write_demos
+
+from raea.datasets.lerobot import LeRobotDataset, LeRobotWriter
+from raea.train.commands import TrainCmd, run_training
+from raea.train.data import DemoBatchSource, cache_features, demo_normalizer, tiny_config, validation_mse
+
+
+def _write(root, ks):
+    with LeRobotWriter(root, embodiment=EMB, fps=10.0, robot_type="sawyer", source="toy", cameras=CAMS) as w:
+        for k in ks:
+            w.add_episode(make_episode("drawer-open-v3", k))
+    return root
+
+
+class ZeroGenerator(torch.nn.Module):
+    """Predicts the normalised mean action (0) everywhere: val MSE = mean squared normalised target."""
+
+    def __init__(self, chunk: int) -> None:
+        super().__init__()
+        self.chunk = chunk
+
+    def predict(self, batch):
+        return torch.zeros(batch["action"].shape[0], self.chunk, 9)
+
+
+def test_validation_mse_has_the_known_answer(tmp_path):
+    enc = fake_encoder()
+    demos = write_demos(tmp_path / "demos")
+    feats = cache_features(LeRobotDataset(demos), enc, list(CAMS), tmp_path / "cache", progress=False)
+    config = tiny_config(k=0, chunk=3)
+    norm = demo_normalizer(feats)
+    source = DemoBatchSource(feats, config, norm, training=False)
+    gen = ZeroGenerator(3)
+    gen.train()
+    got = validation_mse(gen, source, batch_size=7)
+    assert gen.training, "the generator's mode is restored"
+    sq, n = 0.0, 0
+    for f in feats:
+        a = norm.normalize("action", f.actions, f.embodiment)[:, f.action_mask]
+        for t in range(f.length):  # chunk t..t+2, steps past the end masked
+            sq += float((a[t : t + 3] ** 2).sum())
+            n += a[t : t + 3].size
+    assert got["val_samples"] == sum(f.length for f in feats)
+    assert got["val_mse"] == pytest.approx(sq / n, rel=1e-5)
+
+
+def test_train_writes_val_mse_and_refuses_shared_episodes(tmp_path):
+    enc = fake_encoder()
+    demos = write_demos(tmp_path / "demos")  # k = 0, 1, 2
+    bank = build_toy_bank(tmp_path / "bank", enc)
+    common = dict(demos=demos, bank=bank, k=2, steps=2, batch_size=2, chunk=2, d_model=32)
+    common |= dict(cache_dir=tmp_path / "cache", progress=False)
+    val = _write(tmp_path / "val", [10, 11])
+    summary = run_training(TrainCmd(out=tmp_path / "run", val_demos=val, **common), encoder=enc)
+    assert np.isfinite(summary["val_mse"]) and summary["val_samples"] == 20
+    assert json.loads((tmp_path / "run" / "train_summary.json").read_text())["val_mse"] == summary["val_mse"]
+    shared = _write(tmp_path / "shared", [2, 12])
+    with pytest.raises(ValueError, match="shares"):
+        run_training(TrainCmd(out=tmp_path / "run2", val_demos=shared, **common), encoder=enc)
+    with pytest.raises(FileNotFoundError, match="--val-demos"):
+        TrainCmd(out=tmp_path / "run3", val_demos=tmp_path / "nope", **common)
