@@ -13,13 +13,13 @@ back short.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import faiss
 import numpy as np
+
+from raea.atomic import atomic_path
 
 INDEX_KINDS = ("auto", "flat", "hnsw", "ivf")
 EMPTY_SCORE = -np.inf
@@ -322,16 +322,8 @@ def build_tuned(
 
 def save_index(index: faiss.Index, path: Path) -> None:
     """Writes ``index`` to ``path`` atomically (temp file in the same folder, then ``os.replace``)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        faiss.write_index(index, tmp)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    with atomic_path(path) as tmp:
+        faiss.write_index(index, str(tmp))
 
 
 def load_index(path: Path, mmap: bool = False) -> faiss.Index:

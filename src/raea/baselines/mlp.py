@@ -19,6 +19,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from tqdm import tqdm
 
+from raea.atomic import atomic_path
 from raea.baselines.common import (
     FrozenImageFeatures,
     fingerprint,
@@ -145,9 +146,8 @@ def _fit(
 def _save_weights(path: Path, net: MLPNet, stats: dict[str, np.ndarray]) -> None:
     tensors = {f"net.{k}": v.detach().contiguous() for k, v in net.state_dict().items()}
     tensors.update({f"stats.{k}": torch.from_numpy(np.ascontiguousarray(stats[k])) for k in STAT_KEYS})
-    tmp = path.with_name(f".{path.name}.tmp")
-    save_file(tensors, str(tmp))
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp))
 
 
 def train_mlp(

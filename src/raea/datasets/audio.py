@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from raea.datasets.format import DatasetError, commit, temp_path
+from raea.atomic import write_bytes_atomic
+from raea.datasets.format import DatasetError
 
 _FLOAT = 3
 _PCM = 1
@@ -30,15 +31,10 @@ def write_wav(path: Path, sample_rate: int, wave: np.ndarray, atomic: bool = Tru
     body = b"WAVE" + b"fmt " + struct.pack("<I", len(fmt)) + fmt + b"fact" + struct.pack("<I", 4) + fact
     body += b"data" + struct.pack("<I", len(data)) + data
     raw = b"RIFF" + struct.pack("<I", len(body)) + body
-    if not atomic:
+    if atomic:
+        write_bytes_atomic(path, raw, fsync_parent=True)
+    else:
         path.write_bytes(raw)
-        return
-    tmp = temp_path(path)
-    try:
-        tmp.write_bytes(raw)
-        commit(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _chunks(raw: bytes, path: Path) -> dict[bytes, bytes]:

@@ -1,4 +1,4 @@
-"""LeRobot on-disk layout: paths, feature dicts, atomic file writes and checked reads.
+"""LeRobot on-disk layout: paths, feature dicts, atomic JSON/parquet writes and checked reads.
 
 Shared by the episode store's writer and reader (paper §3.2: the policy memory bank is built from
 episodes stored in this layout). Nothing here knows about :class:`raea.schema.Episode`.
@@ -8,14 +8,14 @@ from __future__ import annotations
 
 import difflib
 import json
-import os
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from raea.atomic import atomic_path, write_json_atomic
 
 
 class DatasetError(ValueError):
@@ -70,80 +70,19 @@ def suggest(name: str, choices: Iterable[str]) -> str:
 
 
 # ----------------------------------------------------------------------------------------- atomic writes
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+def write_json(path: Path, data: Any, sync: bool = True) -> None:
+    """Writes ``data`` as LeRobot writes JSON (indent 4, UTF-8) to ``path`` atomically.
 
-
-def temp_path(final: Path) -> Path:
-    """A fresh temp file name beside ``final`` (same folder, so :func:`os.replace` is atomic)."""
-    final.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent)
-    os.close(fd)
-    return Path(name)
-
-
-def commit(tmp: Path, final: Path, sync: bool = True) -> None:
-    """Moves a fully written temp file into place atomically (after an fsync when ``sync``)."""
-    if sync:
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-    os.replace(tmp, final)
-    if sync:
-        _fsync_dir(final.parent)
-
-
-def fsync_file(path: Path) -> None:
-    """Flushes a written file to disk."""
-    with open(path, "rb+") as f:
-        os.fsync(f.fileno())
-
-
-def publish(staged: Sequence[tuple[Path, Path]]) -> None:
-    """Renames fully written (and fsynced) temp files to their final names, then fsyncs the folders.
-
-    Used to make an episode's files appear together, just before its metadata commit.
+    With ``sync`` the file and then its folder are fsynced (see :func:`raea.atomic.atomic_path`);
+    without it the rename is still atomic but may be lost on a power cut.
     """
-    for tmp, final in staged:
-        os.replace(tmp, final)
-    for folder in {final.parent for _, final in staged}:
-        _fsync_dir(folder)
+    write_json_atomic(path, data, indent=4, ensure_ascii=False, fsync=sync, fsync_parent=sync)
 
 
-def write_json_atomic(path: Path, data: Any, sync: bool = True) -> None:
-    """Writes ``data`` as indented JSON to ``path`` atomically (durably when ``sync``)."""
-    tmp = temp_path(path)
-    try:
-        tmp.write_text(json.dumps(data, indent=4, ensure_ascii=False) + "\n", encoding="utf-8")
-        commit(tmp, path, sync=sync)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def write_parquet_atomic(path: Path, table: pa.Table) -> None:
-    """Writes ``table`` to ``path`` atomically (snappy, as LeRobot does)."""
-    tmp = temp_path(path)
-    try:
+def write_parquet(path: Path, table: pa.Table) -> None:
+    """Writes ``table`` to ``path`` atomically and durably (snappy, as LeRobot does)."""
+    with atomic_path(path, fsync_parent=True) as tmp:
         pq.write_table(table, tmp, compression="snappy")
-        commit(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def remove_temp_files(root: Path) -> list[Path]:
-    """Deletes temp files left by an interrupted write under ``root``; returns what it removed."""
-    removed = []
-    for p in root.rglob(".*.tmp"):
-        if p.is_file():
-            p.unlink()
-            removed.append(p)
-    return removed
 
 
 # ---------------------------------------------------------------------------------------- checked reads

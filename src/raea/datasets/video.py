@@ -27,6 +27,7 @@ decoding runs forward, so several episodes may share one file (LeRobot v3.0 ``fr
 from __future__ import annotations
 
 from collections.abc import Sequence
+from contextlib import AbstractContextManager, nullcontext
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,8 @@ from typing import Any
 import av
 import numpy as np
 
-from raea.datasets.format import DatasetError, commit, temp_path
+from raea.atomic import atomic_path
+from raea.datasets.format import DatasetError
 
 CODEC = "libx264rgb"
 """The encoder; the stream it writes is ``h264``."""
@@ -53,30 +55,26 @@ def encode_video(path: Path, frames: np.ndarray, fps: float, atomic: bool = True
     """Writes ``frames`` ``(T, H, W, 3)`` uint8 RGB to ``path``, frame ``t`` at time ``t / fps``.
 
     With ``atomic`` the file appears complete or not at all (temp file, fsync, rename); without it
-    the caller writes to a temp name of its own and publishes it (see :func:`raea.datasets.format.publish`).
+    the caller writes to a temp name of its own and publishes it (see :func:`raea.atomic.publish`).
     """
     if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[3] != 3:
         raise DatasetError(f"{path}: frames must be uint8 (T, H, W, 3), got {frames.dtype} {frames.shape}")
     rate = fps_fraction(fps)
-    tmp = temp_path(path) if atomic else path
-    try:
-        with av.open(str(tmp), "w", format="mp4") as container:
-            stream = container.add_stream(CODEC, rate=rate)
-            assert isinstance(stream, av.VideoStream)
-            stream.width, stream.height = int(frames.shape[2]), int(frames.shape[1])
-            stream.pix_fmt = "rgb24"
-            stream.options = dict(ENCODER_OPTIONS)
-            for t, img in enumerate(frames):
-                frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
-                frame.pts = t
-                frame.time_base = 1 / rate
-                container.mux(stream.encode(frame))
-            container.mux(stream.encode(None))
-        if atomic:
-            commit(tmp, path)
-    finally:
-        if atomic:
-            tmp.unlink(missing_ok=True)
+    target: AbstractContextManager[Path] = (
+        atomic_path(path, fsync_parent=True) if atomic else nullcontext(path)
+    )
+    with target as tmp, av.open(str(tmp), "w", format="mp4") as container:
+        stream = container.add_stream(CODEC, rate=rate)
+        assert isinstance(stream, av.VideoStream)
+        stream.width, stream.height = int(frames.shape[2]), int(frames.shape[1])
+        stream.pix_fmt = "rgb24"
+        stream.options = dict(ENCODER_OPTIONS)
+        for t, img in enumerate(frames):
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
+            frame.pts = t
+            frame.time_base = 1 / rate
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode(None))
 
 
 def _decode_window(path: Path, start: float, stop: float, tol: float) -> tuple[list[float], list[np.ndarray]]:

@@ -14,13 +14,15 @@ row is. ``meta/tasks.parquet`` (new tasks only) is written before, ``meta/info.j
 correctly; reopening it with a writer repairs what the kill left behind (temp files, files of an
 uncommitted episode if it died between the renames, a trailing unused task, stale totals in
 ``info.json``), and ``raea data verify`` reports those leftovers until then.
+
+The writer's parts: :mod:`raea.datasets.checks` (does an episode fit the dataset),
+:mod:`raea.datasets.resume` (lock, reopen, repair), :mod:`raea.datasets.layout` (features and tables)
+and, here, the class and the commit protocol.
 """
 
 from __future__ import annotations
 
-import fcntl
 import json
-import os
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -31,21 +33,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from raea.atomic import fsync_file, publish, remove_temp_files, temp_path
 from raea.datasets import format as fmt
+from raea.datasets import resume
 from raea.datasets import stats as st
 from raea.datasets.audio import write_wav
+from raea.datasets.checks import DatasetSpec, check_fits
 from raea.datasets.format import DatasetError
-from raea.datasets.layout import (
-    EPISODES_PER_META_FILE,
-    build_features,
-    data_table,
-    diff,
-    meta_schema,
-)
+from raea.datasets.layout import EPISODES_PER_META_FILE, build_features, data_table, meta_schema
 from raea.datasets.video import encode_video
 from raea.schema import EmbodimentSpec, Episode, SchemaError
-
-LOCK_NAME = ".raea-writer.lock"
 
 
 class LeRobotWriter:
@@ -104,6 +101,16 @@ class LeRobotWriter:
         self.pointcloud_points = pointcloud_points
         self.audio = audio
         self.environment_state_dim = environment_state_dim
+        self._spec = DatasetSpec(
+            source=source,
+            embodiment=embodiment,
+            fps=self.fps,
+            cameras=self.cameras,
+            depth=depth,
+            pointcloud_points=pointcloud_points,
+            audio=audio,
+            environment_state_dim=environment_state_dim,
+        )
         self.features = build_features(
             embodiment, self.fps, self.cameras, depth, pointcloud_points, environment_state_dim
         )
@@ -118,9 +125,9 @@ class LeRobotWriter:
         self._n_frames = 0
         self._closed = False
         self._warned: set[str] = set()
-        self._lock_fd = self._lock()
+        self._lock_fd = resume.lock_folder(self.root)
         try:
-            if self._is_existing():
+            if resume.holds_dataset(self.root):
                 self._resume()
             else:
                 self._create()
@@ -175,15 +182,15 @@ class LeRobotWriter:
         tasks = list(self._tasks)
         if episode.instructions[0] not in tasks:
             tasks.append(episode.instructions[0])
-            fmt.write_parquet_atomic(self.root / fmt.TASKS_PATH, fmt.tasks_table(tasks))
+            fmt.write_parquet(self.root / fmt.TASKS_PATH, fmt.tasks_table(tasks))
         task_index = tasks.index(episode.instructions[0])
         staged: list[tuple[Path, Path]] = []
         try:
             row, ep_stats = self._write_payload(episode, index, task_index, staged)
             meta, meta_file = self._stage_meta(row)
             for tmp, _ in [*staged, meta_file]:
-                fmt.fsync_file(tmp)
-            fmt.publish(staged)  # the episode's files appear together, just before ...
+                fsync_file(tmp)
+            publish(staged)  # the episode's files appear together, just before ...
             self._commit_meta(*meta_file)  # ... the commit point
         finally:
             for tmp, _ in staged:
@@ -197,7 +204,7 @@ class LeRobotWriter:
         self._last_meta = meta
         self._write_info()
         self._agg = st.aggregate([self._agg, ep_stats]) if self._agg else ep_stats
-        fmt.write_json_atomic(self.root / fmt.STATS_PATH, st.to_json(self._agg), sync=False)
+        fmt.write_json(self.root / fmt.STATS_PATH, st.to_json(self._agg), sync=False)
         return index
 
     def close(self) -> None:
@@ -206,7 +213,7 @@ class LeRobotWriter:
             return
         try:
             self._write_info(sync=True)
-            fmt.write_json_atomic(self.root / fmt.STATS_PATH, st.to_json(st.aggregate(self._ep_stats)))
+            fmt.write_json(self.root / fmt.STATS_PATH, st.to_json(st.aggregate(self._ep_stats)))
         finally:
             self._closed = True
             self._unlock()
@@ -220,111 +227,25 @@ class LeRobotWriter:
         self.close()
 
     # ---------------------------------------------------------------------------------- open / resume
-    def _lock(self) -> int:
-        self.root.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.root / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError as e:
-            os.close(fd)
-            raise DatasetError(f"{self.root}: another LeRobotWriter has this dataset open") from e
-        return fd
-
     def _unlock(self) -> None:
         if self._lock_fd >= 0:
-            fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-            os.close(self._lock_fd)
+            resume.unlock_folder(self._lock_fd)
             self._lock_fd = -1
 
-    def _is_existing(self) -> bool:
-        if (self.root / fmt.INFO_PATH).exists():
-            return True
-        others = sorted(p.name for p in self.root.iterdir() if p.name not in (LOCK_NAME, "meta"))
-        meta = self.root / "meta"
-        meta_files = sorted(p.name for p in meta.iterdir()) if meta.is_dir() else []
-        if others or [m for m in meta_files if m != Path(fmt.RAEA_PATH).name and not m.endswith(".tmp")]:
-            raise DatasetError(
-                f"{self.root}: folder is not empty ({(others + meta_files)[:5]}) and holds no "
-                f"{fmt.INFO_PATH}; give an empty or new folder"
-            )
-        return False
-
     def _create(self) -> None:
-        fmt.remove_temp_files(self.root)
-        fmt.write_json_atomic(self.root / fmt.RAEA_PATH, self._raea)
-        fmt.write_json_atomic(self.root / fmt.INFO_PATH, self._info)
+        remove_temp_files(self.root)
+        fmt.write_json(self.root / fmt.RAEA_PATH, self._raea)
+        fmt.write_json(self.root / fmt.INFO_PATH, self._info)
 
     def _resume(self) -> None:
-        info = fmt.read_json(self.root / fmt.INFO_PATH)
-        if not (self.root / fmt.RAEA_PATH).is_file():
-            raise DatasetError(
-                f"{self.root}: holds a LeRobot dataset ({info.get('codebase_version')!r}) that raea did not "
-                f"write (no {fmt.RAEA_PATH}); refusing to append to it"
-            )
-        raea = fmt.read_json(self.root / fmt.RAEA_PATH)
-        problems = diff(info.get("features", {}), self.features, "features")
-        problems += diff(raea, self._raea, "meta/raea.json")
-        if info.get("codebase_version") != fmt.V30:
-            problems.append(
-                f"codebase_version: {info.get('codebase_version')!r} on disk, {fmt.V30!r} requested"
-            )
-        if info.get("fps") != self.fps:
-            problems.append(f"fps: {info.get('fps')!r} on disk, {self.fps!r} requested")
-        if info.get("robot_type") != self._info["robot_type"]:
-            problems.append(
-                f"robot_type: {info.get('robot_type')!r} on disk, {self._info['robot_type']!r} requested"
-            )
-        if problems:
-            raise DatasetError(
-                f"{self.root}: holds a different dataset; refusing to append. Differences (on disk vs "
-                f"requested): " + "; ".join(problems[:8])
-            )
-        self._load_committed()
+        """Checks the folder holds this dataset, loads what is committed and repairs the leftovers."""
+        resume.check_same_dataset(self.root, self.features, self._raea, self.fps, self._info["robot_type"])
+        committed = resume.load_committed(self.root, self._schema)
+        self._ids, self._ep_stats = committed.ids, committed.ep_stats
+        self._n_frames, self._last_meta = committed.n_frames, committed.last_meta
         self._agg = st.aggregate(self._ep_stats)
-        self._repair()
-
-    def _load_committed(self) -> None:
-        files = sorted((self.root / fmt.EPISODES_DIR).glob("*/*.parquet"))
-        tables = [fmt.read_parquet(p) for p in files]
-        for p, t in zip(files, tables, strict=True):
-            for row in t.to_pylist():
-                want = len(self._ids)
-                if row["episode_index"] != want:
-                    raise DatasetError(f"{p}: episode_index {row['episode_index']} where {want} was expected")
-                self._ids[row["raea/episode_id"]] = want
-                self._ep_stats.append(st.from_columns(row))
-                self._n_frames += int(row["length"])
-        if tables:
-            try:
-                self._last_meta = tables[-1].select(self._schema.names).cast(self._schema)
-            except (pa.ArrowException, KeyError) as e:
-                raise DatasetError(f"{files[-1]}: episode metadata does not match this writer: {e}") from e
-        tasks_path = self.root / fmt.TASKS_PATH
-        self._tasks = fmt.read_tasks(tasks_path) if tasks_path.exists() else []
-
-    def _repair(self) -> None:
-        """Removes what an interrupted :meth:`add_episode` left behind; rewrites tasks/info if stale."""
-        fmt.remove_temp_files(self.root)
-        n = len(self._ids)
-        for pattern in ["data/chunk-*/file-*.parquet", "videos/*/chunk-*/file-*.mp4"]:
-            for p in self.root.glob(pattern):
-                number = _file_number(p)
-                if number is not None and number >= n:
-                    p.unlink()
-        for p in (self.root / fmt.AUDIO_DIR).glob("episode_*_*.wav"):
-            index = p.stem.split("_")[1]
-            if index.isdigit() and int(index) >= n:
-                p.unlink()
-        used = [t for tasks in self._all_tasks() for t in tasks]
-        keep = max((self._tasks.index(t) for t in used if t in self._tasks), default=-1) + 1
-        if keep < len(self._tasks):
-            self._tasks = self._tasks[:keep]
-            fmt.write_parquet_atomic(self.root / fmt.TASKS_PATH, fmt.tasks_table(self._tasks))
+        self._tasks = resume.repair(self.root, len(self._ids), committed.tasks)
         self._write_info()
-
-    def _all_tasks(self) -> list[list[str]]:
-        files = sorted((self.root / fmt.EPISODES_DIR).glob("*/*.parquet"))
-        return [t for p in files for t in fmt.read_parquet(p, columns=["tasks"]).column("tasks").to_pylist()]
 
     # --------------------------------------------------------------------------------------- writing
     def _check_episode(self, ep: Episode) -> None:
@@ -335,68 +256,13 @@ class LeRobotWriter:
             raise DatasetError(f"{self.root}: {e}") from e
         if ep.episode_id in self._ids:
             raise DatasetError(f"{name} is already in the dataset (episode index {self._ids[ep.episode_id]})")
-        if ep.source != self.source:
-            raise DatasetError(f"{name} has source {ep.source!r}, the dataset holds {self.source!r}")
-        if ep.embodiment != self.embodiment:
-            raise DatasetError(
-                f"{name} has embodiment {ep.embodiment.to_dict()}, the dataset holds {self.embodiment.to_dict()}"
-            )
-        if abs(ep.fps - self.fps) > 1e-9:
-            raise DatasetError(f"{name} has fps {ep.fps}, the dataset holds {self.fps}")
-        if set(ep.images) != set(self.cameras):
-            raise DatasetError(
-                f"{name} has cameras {sorted(ep.images)}, the dataset holds {sorted(self.cameras)}"
-            )
-        T = ep.length
-        for cam, (h, w) in self.cameras.items():
-            if ep.images[cam].shape != (T, h, w, 3):
-                raise DatasetError(
-                    f"{name}: images[{cam!r}] has shape {ep.images[cam].shape}, expected {(T, h, w, 3)}"
-                )
-        self._check_extras(ep, name)
+        check_fits(ep, self._spec, name)
         dropped = sorted(set(ep.extra) - {"environment_state"} - self._warned)
         if dropped:
             self._warned.update(dropped)
             warnings.warn(
                 f"{name}: extra keys {dropped} are not stored (only 'environment_state' is)", stacklevel=3
             )
-
-    def _check_extras(self, ep: Episode, name: str) -> None:
-        T = ep.length
-        if self.depth:
-            depth = ep.depth or {}
-            if set(depth) != set(self.cameras):
-                raise DatasetError(
-                    f"{name} has depth for {sorted(depth)}, the dataset needs {sorted(self.cameras)}"
-                )
-            for cam, (h, w) in self.cameras.items():
-                if depth[cam].shape != (T, h, w):
-                    raise DatasetError(
-                        f"{name}: depth[{cam!r}] has shape {depth[cam].shape}, expected {(T, h, w)}"
-                    )
-        elif ep.depth:
-            raise DatasetError(f"{name} has depth but the dataset was opened with depth=False")
-        if self.pointcloud_points is not None:
-            want = (T, self.pointcloud_points, 3)
-            if ep.pointcloud is None or ep.pointcloud.shape != want:
-                got = None if ep.pointcloud is None else ep.pointcloud.shape
-                raise DatasetError(f"{name}: pointcloud has shape {got}, expected {want}")
-        elif ep.pointcloud is not None:
-            raise DatasetError(
-                f"{name} has a pointcloud but the dataset was opened with pointcloud_points=None"
-            )
-        if ep.audio and not self.audio:
-            raise DatasetError(f"{name} has audio but the dataset was opened with audio=False")
-        env = ep.extra.get("environment_state")
-        if self.environment_state_dim is not None:
-            want_env = (T, self.environment_state_dim)
-            got_env = None if env is None else np.shape(env)
-            if got_env != want_env:
-                raise DatasetError(
-                    f"{name}: extra['environment_state'] has shape {got_env}, expected {want_env}"
-                )
-        elif env is not None:
-            raise DatasetError(f"{name} has extra['environment_state'] but environment_state_dim is None")
 
     def _write_payload(
         self, ep: Episode, index: int, task_index: int, staged: list[tuple[Path, Path]]
@@ -406,7 +272,7 @@ class LeRobotWriter:
 
         def stage(rel: str) -> Path:
             final = self.root / rel
-            staged.append((fmt.temp_path(final), final))
+            staged.append((temp_path(final), final))
             return staged[-1][0]
 
         chunk, file = fmt.chunk_file(index)
@@ -457,13 +323,13 @@ class LeRobotWriter:
         new = pa.Table.from_pylist([row], schema=self._schema)
         table = pa.concat_tables([self._last_meta, new]) if index % EPISODES_PER_META_FILE else new
         final = self.root / fmt.EPISODES_PATH.format(chunk_index=m_chunk, file_index=m_file)
-        tmp = fmt.temp_path(final)
+        tmp = temp_path(final)
         pq.write_table(table, tmp, compression="snappy")
         return table, (tmp, final)
 
     def _commit_meta(self, tmp: Path, final: Path) -> None:
         """Renames the staged ``meta/episodes`` file into place: the episode is now committed."""
-        fmt.publish([(tmp, final)])
+        publish([(tmp, final)])
 
     def _write_info(self, sync: bool = False) -> None:
         """Rewrites ``meta/info.json``; not fsynced by default (reopening recomputes it anyway)."""
@@ -474,7 +340,7 @@ class LeRobotWriter:
             total_tasks=len(self._tasks),
             splits={"train": f"0:{n}"} if n else {},
         )
-        fmt.write_json_atomic(self.root / fmt.INFO_PATH, self._info, sync=sync)
+        fmt.write_json(self.root / fmt.INFO_PATH, self._info, sync=sync)
 
 
 def _raea_columns(ep: Episode, audio: list[str]) -> dict[str, Any]:
@@ -488,12 +354,6 @@ def _raea_columns(ep: Episode, audio: list[str]) -> dict[str, Any]:
         "raea/success": None if ep.success is None else [bool(x) for x in ep.success],
         "raea/audio": audio,
     }
-
-
-def _file_number(path: Path) -> int | None:
-    """``chunk * CHUNKS_SIZE + file`` for ``.../chunk-CCC/file-FFF.ext``, or None for other names."""
-    chunk, file = path.parent.name.removeprefix("chunk-"), path.stem.removeprefix("file-")
-    return int(chunk) * fmt.CHUNKS_SIZE + int(file) if chunk.isdigit() and file.isdigit() else None
 
 
 def _column_array(table: pa.Table, key: str) -> np.ndarray:

@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
+from raea.atomic import atomic_path
 from raea.encoders.base import (
     TORCH_THREADS,
     EncoderError,
-    atomic_target,
     batches,
     default_cache_dir,
     file_sha256,
@@ -126,23 +126,18 @@ def export_onnx(weights: Path, size: tuple[int, int], cache_dir: Path) -> Path:
     if final.is_file():
         return final
     net = _feature_map_module(_build_torch_model(weights, size))
-    tmp = atomic_target(final)
-    try:
-        with warnings.catch_warnings(), torch.no_grad():
-            warnings.simplefilter("ignore")
-            torch.onnx.export(
-                net,
-                (torch.zeros(1, 3, h, w),),
-                str(tmp),
-                input_names=["image"],
-                output_names=["features"],
-                dynamic_axes={"image": {0: "batch"}, "features": {0: "batch"}},
-                opset_version=17,
-                dynamo=False,
-            )
-        tmp.replace(final)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_path(final, fsync=False) as tmp, warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            net,
+            (torch.zeros(1, 3, h, w),),
+            str(tmp),
+            input_names=["image"],
+            output_names=["features"],
+            dynamic_axes={"image": {0: "batch"}, "features": {0: "batch"}},
+            opset_version=17,
+            dynamo=False,
+        )
     return final
 
 

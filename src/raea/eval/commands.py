@@ -57,7 +57,7 @@ class EvalConfig:
         seeds: evaluation seed indices, e.g. "0,1,2" or "0-4" (env seeds are EVAL_SEED_BASE + offsets).
         out: output folder for cell JSONs and videos.
         videos: rollouts per cell saved as mp4.
-        workers: processes running rollouts (each loads the policy once).
+        workers: processes running rollouts, shared by every policy (each worker loads a policy once).
         max_steps: step limit per rollout.
         progress: show progress bars.
     """
@@ -93,34 +93,32 @@ class EvalConfig:
 
 def run(cfg: EvalConfig) -> int:
     """Evaluates every policy of ``cfg`` and prints the per-task and overall success table."""
-    from raea.eval.rollout import evaluate_policy
+    from raea.eval.rollout import evaluate_runs
     from raea.sim.metaworld import resolve_tasks
 
     tasks = resolve_tasks(cfg.tasks or DEFAULT_TASKS[cfg.suite])
     seeds = parse_seeds(cfg.seeds)
-    cells: list[CellResult] = []
-    for run_dir in cfg.policy:
-        result = evaluate_policy(
-            run_dir,
-            tasks,
-            out=cfg.out,
-            rollouts=cfg.rollouts,
-            seeds=seeds,
-            suite=cfg.suite,
-            videos=cfg.videos,
-            workers=cfg.workers,
-            max_steps=cfg.max_steps,
-            progress=cfg.progress,
-        )
+    result = evaluate_runs(  # every policy in one process pool
+        [(run_dir, tasks) for run_dir in cfg.policy],
+        out=cfg.out,
+        rollouts=cfg.rollouts,
+        seeds=seeds,
+        suite=cfg.suite,
+        videos=cfg.videos,
+        workers=cfg.workers,
+        max_steps=cfg.max_steps,
+        progress=cfg.progress,
+    )
+    print(
+        f"[eval] {len(cfg.policy)} policies: {result.executed_rollouts} rollouts run, "
+        f"{result.reused_cells} finished cell(s) reused",
+        file=sys.stderr,
+    )
+    cells: list[CellResult] = list(result.cells)
+    for c in cells:
         print(
-            f"[eval] {run_dir}: {result.executed_rollouts} rollouts run, {result.reused_cells} finished cell(s) reused",
-            file=sys.stderr,
+            f"{c.key.task:<28} {c.key.method:<18} seed {c.key.train_seed}: success rate {c.rate:.3f} ({c.successes}/{c.n})"
         )
-        for c in result.cells:
-            print(
-                f"{c.key.task:<28} {c.key.method:<18} seed {c.key.train_seed}: success rate {c.rate:.3f} ({c.successes}/{c.n})"
-            )
-        cells += result.cells
     print()
     print(format_table(summarise([c.outcome() for c in cells])))
     print(f"\ncells: {Path(cfg.out) / 'cells'}")

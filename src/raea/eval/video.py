@@ -5,12 +5,12 @@ A few rollouts per evaluation cell are kept as videos so a reader can see what a
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+
+from raea.atomic import atomic_path
 
 
 def tile_cameras(images: Mapping[str, np.ndarray], cameras: Sequence[str]) -> np.ndarray:
@@ -41,28 +41,24 @@ def write_mp4(frames: Sequence[np.ndarray], path: str | Path, fps: float = 30.0)
     import av
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".mp4", dir=path.parent)
-    os.close(fd)
-    try:
-        with av.open(tmp, mode="w", format="mp4") as container:
-            stream = container.add_stream("libx264", rate=round(fps))
-            first = _even(np.asarray(frames[0]))
-            stream.height, stream.width = first.shape[:2]
-            stream.pix_fmt = "yuv420p"
-            stream.options = {"crf": "23", "preset": "veryfast"}
-            for i, f in enumerate(frames):
-                f = np.asarray(f, dtype=np.uint8)
-                if f.shape != shape:
-                    raise ValueError(f"write_mp4: frame {i} has shape {f.shape}, frame 0 has {shape}")
-                for packet in stream.encode(av.VideoFrame.from_ndarray(_even(f), format="rgb24")):
-                    container.mux(packet)
-            for packet in stream.encode():
+    # the container closes (and flushes) before the atomic rename
+    with (
+        atomic_path(path, suffix=".mp4", fsync=False) as tmp,
+        av.open(str(tmp), mode="w", format="mp4") as container,
+    ):
+        stream = container.add_stream("libx264", rate=round(fps))
+        first = _even(np.asarray(frames[0]))
+        stream.height, stream.width = first.shape[:2]
+        stream.pix_fmt = "yuv420p"
+        stream.options = {"crf": "23", "preset": "veryfast"}
+        for i, f in enumerate(frames):
+            f = np.asarray(f, dtype=np.uint8)
+            if f.shape != shape:
+                raise ValueError(f"write_mp4: frame {i} has shape {f.shape}, frame 0 has {shape}")
+            for packet in stream.encode(av.VideoFrame.from_ndarray(_even(f), format="rgb24")):
                 container.mux(packet)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        for packet in stream.encode():
+            container.mux(packet)
     return path
 
 

@@ -4,12 +4,13 @@
 :mod:`raea.policy.modeling_raea`; ``select_action(observation) -> action`` runs the whole agent on one
 environment observation: encode the cameras and the instruction, retrieve k fragments from the memory
 bank (query = instruction + observation at the first frame of an instruction, observation only
-afterwards, paper §3.2), predict a chunk of H actions, de-normalise, and play them from an action queue
+afterwards, paper §3.2; or the instruction / the observation only, config.json ``query``), predict a chunk of H actions, de-normalise, and play them from an action queue
 (``n_action_steps`` of each chunk; then a new retrieval and prediction). ``reset()`` starts a new episode.
 
 A saved policy is a folder: ``model.safetensors``, ``config.json`` (generator config, embodiment, cameras,
 image size, encoder identity, the bank's path and identity, the eval harness's fields) and ``stats.json``
-(per-embodiment normalisation).
+(per-embodiment normalisation of the policy's own data; under ``@retrieved``, the bank's stats, which
+normalise retrieved fragments).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import Tensor
 
-from raea.atomic import write_json_atomic
+from raea.atomic import atomic_path, write_json_atomic
 from raea.policy.configuration_raea import RAEAConfig
 from raea.policy.modeling_raea import RAEAGenerator
 from raea.policy.normalize import Normalizer
@@ -41,9 +42,8 @@ def save_generator(
     """Writes model.safetensors, stats.json and config.json (``meta`` + the generator config) atomically."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    tmp = folder / f".{MODEL_FILE}.tmp"
-    save_file({k: v.contiguous() for k, v in generator.state_dict().items()}, str(tmp))
-    tmp.replace(folder / MODEL_FILE)
+    with atomic_path(folder / MODEL_FILE) as tmp:
+        save_file({k: v.contiguous() for k, v in generator.state_dict().items()}, str(tmp))
     normalizer.save(folder / STATS_FILE)
     write_json_atomic(
         folder / CONFIG_FILE, {**meta, "policy_type": "raea", "generator": generator.config.to_dict()}
