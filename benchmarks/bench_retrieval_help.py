@@ -8,10 +8,12 @@ demos, the bank is queried as the policy would (query modes both / text / image,
 off) and the retrieved fragments' first H actions are compared with the frame's true next H actions
 (MSE in raw action units, Meta-World actions lie in [-1, 1]). References: random bank fragments, the
 training demos' mean action, and the nearest same-task frame of the training demos by image feature
-(what a same-task memory could offer). Also: which bank tasks are retrieved.
+(what a same-task memory could offer); the last two also in the normalised units of ``val_mse`` (the
+demos' stats), to compare with trained policies. Also: which bank tasks are retrieved.
 
 ``variants``: trains BC (k = 0) and RAEA variants on the training demos of each task with
-``raea train --val-demos`` and tabulates the held-out action-chunk MSE. Variants: ``--diversity``,
+``raea train --val-demos`` and tabulates the held-out action-chunk MSE (``val_mse_raw``, raw action units;
+runs trained before that metric existed are re-validated with ``raea validate``). Variants: ``--diversity``,
 ``--query``, and a "same-task bank" (the bank is the task's own larger demo set; own episode excluded in
 training), which tells whether the fusion can use relevant fragments when they exist.
 
@@ -69,7 +71,7 @@ def _err(
 def content(args: argparse.Namespace) -> dict:
     from raea.bank import MemoryBank, Retriever, RetrieverConfig
     from raea.encoders import load_encoders
-    from raea.train.data import query_inputs
+    from raea.train.data import demo_normalizer, query_inputs
 
     work = Path(args.work)
     bank = MemoryBank.open(work / "bank")
@@ -92,7 +94,17 @@ def content(args: argparse.Namespace) -> dict:
             [np.stack([np.full(f.length, e), np.arange(f.length)], 1) for e, f in enumerate(train)]
         )
         row: dict[str, Any] = {"task": task, "val_frames": int(sum(f.length for f in val))}
-        errs: dict[str, list[np.ndarray]] = {"train_mean": [], "random": [], "same_task_nn": []}
+        errs: dict[str, list[np.ndarray]] = {
+            k: []
+            for k in (
+                "train_mean",
+                "random",
+                "same_task_nn",
+                "normalised_train_mean",
+                "normalised_same_task_nn",
+            )
+        }
+        norm, emb = demo_normalizer(train), train[0].embodiment
         tasks_seen: dict[str, Counter] = {}
         for f in val:
             t = np.arange(f.length)
@@ -111,6 +123,10 @@ def content(args: argparse.Namespace) -> dict:
             nn_chunks = [_future(train[e].actions, np.array([s]), H) for e, s in tr_idx[nn]]
             nn_pred, nn_mask = np.stack([c[0][0] for c in nn_chunks]), np.stack([c[1][0] for c in nn_chunks])
             errs["same_task_nn"].append(_err(nn_pred, nn_mask, true, tmask, dims))
+            # the same two references in the units of the training loss / val_mse (the demos' stats)
+            ntrue, npred = (norm.normalize("action", x, emb) for x in (true, nn_pred))
+            errs["normalised_train_mean"].append(_err(np.zeros_like(ntrue), tmask, ntrue, tmask, dims))
+            errs["normalised_same_task_nn"].append(_err(npred, nn_mask, ntrue, tmask, dims))
             instr = np.repeat(f.instr[:1], f.length, axis=0)
             for mode in ("both", "text", "image"):
                 for thr in (0.9, None):
@@ -158,6 +174,7 @@ VARIANTS: dict[str, list[str]] = {
 
 def variants(args: argparse.Namespace) -> dict:
     from raea.cli import main
+    from raea.train.validate import validate_run
 
     work, out_root = Path(args.work), Path(args.runs)
     names = args.variants.split(",")
@@ -180,22 +197,28 @@ def variants(args: argparse.Namespace) -> dict:
                 cmd += ["--val-demos", str(Path(args.val) / task), "--no-progress"]
                 assert main(cmd) == 0, f"training {name} on {task} failed"
             s = json.loads(summary.read_text())
+            m = s if "val_mse_raw" in s else validate_run(run, Path(args.val) / task, progress=False)
             rows.append(
                 {
                     "task": task,
                     "variant": name,
-                    "val_mse": s["val_mse"],
-                    "train_loss": s.get("loss"),
+                    "val_mse_raw": m["val_mse_raw"],
+                    "val_mse": m["val_mse"],
+                    "train_loss_ema": s.get("loss_ema"),
                     "seconds": s.get("total_seconds"),
                 }
             )
-            print(f"{task} {name}: val_mse {s['val_mse']:.4f}", flush=True)
+            print(
+                f"{task} {name}: val_mse_raw {m['val_mse_raw']:.5f} (normalised {m['val_mse']:.4f})",
+                flush=True,
+            )
     table = {}
     for name in names:
-        vals = [r["val_mse"] for r in rows if r["variant"] == name]
+        mine = [r for r in rows if r["variant"] == name]
         table[name] = {
-            "mean_val_mse": float(np.mean(vals)),
-            "per_task": {r["task"]: r["val_mse"] for r in rows if r["variant"] == name},
+            "mean_val_mse_raw": float(np.mean([r["val_mse_raw"] for r in mine])),
+            "per_task_raw": {r["task"]: r["val_mse_raw"] for r in mine},
+            "per_task_normalised": {r["task"]: r["val_mse"] for r in mine},
         }
     return {"demos": args.demos, "seed": args.seed, "steps": args.steps, "rows": rows, "summary": table}
 

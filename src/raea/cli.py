@@ -17,6 +17,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "data": ("raea.datasets.commands", "Inspect and validate an episode dataset (LeRobot v2.1/v3.0)."),
     "bank": ("raea.bank.commands", "Build, inspect, verify and query a policy memory bank."),
     "train": ("raea.train.commands", "Train the policy generator by behaviour cloning."),
+    "validate": (
+        "raea.train.validate",
+        "Held-out action-chunk error of a trained run (choose settings on this).",
+    ),
     "baseline": (
         "raea.baselines.commands",
         "Train a baseline on the same demos (pretrained-feature MLP, VINN).",

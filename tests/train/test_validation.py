@@ -43,14 +43,18 @@ def test_validation_mse_has_the_known_answer(tmp_path):
     gen.train()
     got = validation_mse(gen, source, batch_size=7)
     assert gen.training, "the generator's mode is restored"
-    sq, n = 0.0, 0
+    sq, raw, n = 0.0, 0.0, 0
+    mean = norm.get("action", feats[0].embodiment).mean[feats[0].action_mask]
     for f in feats:
         a = norm.normalize("action", f.actions, f.embodiment)[:, f.action_mask]
+        r = f.actions[:, f.action_mask] - mean  # predicting 0 (normalised) = predicting the mean (raw)
         for t in range(f.length):  # chunk t..t+2, steps past the end masked
             sq += float((a[t : t + 3] ** 2).sum())
+            raw += float((r[t : t + 3] ** 2).sum())
             n += a[t : t + 3].size
     assert got["val_samples"] == sum(f.length for f in feats)
     assert got["val_mse"] == pytest.approx(sq / n, rel=1e-5)
+    assert got["val_mse_raw"] == pytest.approx(raw / n, rel=1e-4)
 
 
 def test_train_writes_val_mse_and_refuses_shared_episodes(tmp_path):
@@ -64,7 +68,13 @@ def test_train_writes_val_mse_and_refuses_shared_episodes(tmp_path):
     assert np.isfinite(summary["val_mse"]) and summary["val_samples"] == 20
     assert json.loads((tmp_path / "run" / "train_summary.json").read_text())["val_mse"] == summary["val_mse"]
     shared = _write(tmp_path / "shared", [2, 12])
-    with pytest.raises(ValueError, match="shares"):
+    from raea.cli import main
+    from raea.train.validate import validate_run
+
+    again = validate_run(tmp_path / "run", val, cache_dir=tmp_path / "cache", progress=False, encoder=enc)
+    assert again["val_mse"] == pytest.approx(summary["val_mse"], rel=1e-5)  # the saved run gives the same
+    assert main(["validate", "--policy", str(tmp_path / "run"), "--demos", str(tmp_path / "nope")]) == 2
+    with pytest.raises(ValueError, match="share"):
         run_training(TrainCmd(out=tmp_path / "run2", val_demos=shared, **common), encoder=enc)
     with pytest.raises(FileNotFoundError, match="--val-demos"):
         TrainCmd(out=tmp_path / "run3", val_demos=tmp_path / "nope", **common)

@@ -32,9 +32,9 @@ from raea.train.data import (
     cache_features,
     dataset_fingerprint,
     demo_normalizer,
-    validation_mse,
 )
 from raea.train.trainer import TrainConfig, Trainer, get_preset
+from raea.train.validate import validate
 
 DEFAULT_STEPS = 2000
 DEFAULT_FRAGMENT_LENGTH = 8  # used only when there is no bank (k = 0)
@@ -221,22 +221,23 @@ def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
     save_generator(cmd.out, generator, normalizer, meta)
     val = {}
     if cmd.val_demos is not None:
-        val_ds = LeRobotDataset(cmd.val_demos)
-        val_features = cache_features(val_ds, encoder, cameras, Path(cache), progress=cmd.progress)
-        seeds = [
-            {(m["task"], m["seed"]) for m in map(d.episode_meta, range(len(d))) if m.get("seed") is not None}
-            for d in (dataset, val_ds)
-        ]
-        leaked = sorted(seeds[0] & seeds[1], key=str)
-        if leaked:
-            raise ValueError(
-                f"--val-demos shares (task, seed) episode(s) {leaked[:5]} with --demos; hold them out"
-            )
-        val_source = DemoBatchSource(
-            val_features, config, normalizer, retriever, seed=cmd.seed, query=cmd.query, training=False
+        val = validate(
+            generator,
+            normalizer,
+            retriever,
+            encoder,
+            cameras,
+            cmd.val_demos,
+            Path(cache),
+            query=cmd.query,
+            seed=cmd.seed,
+            train_demos=dataset,
+            progress=cmd.progress,
         )
-        val = validation_mse(generator, val_source)
-        print(f"validation: action-chunk MSE {val['val_mse']:.4f} on {int(val['val_samples'])} samples")
+        print(
+            f"validation: action-chunk MSE {val['val_mse_raw']:.5f} raw ({val['val_mse']:.4f} normalised) "
+            f"on {int(val['val_samples'])} samples"
+        )
     summary = {
         **result,
         **val,

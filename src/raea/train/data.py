@@ -417,20 +417,33 @@ class DemoBatchSource:
 
 @torch.no_grad()
 def validation_mse(generator: Any, source: DemoBatchSource, batch_size: int = 64) -> dict[str, float]:
-    """Masked MSE of the normalised action chunk over every sample of ``source`` (one pass, in order).
+    """Masked MSE of the action chunk over every sample of ``source`` (one pass, in order).
 
     ``source`` should be built with ``training=False`` (no query dropout) on held-out demonstrations; the
-    generator is put in eval mode for the pass and restored after. Returns ``{"val_mse", "val_samples"}``.
+    generator is put in eval mode for the pass and restored after.
+
+    Returns:
+        ``val_mse``: in normalised units (those of the training loss); ``val_mse_raw``: in raw action
+        units (the error times each dim's std squared), which does not blow up a dimension that is
+        constant in the demos (std floored, e.g. a gripper command that is always -1), so it is the one
+        to compare methods by; ``val_samples``.
     """
     was_training = generator.training
     generator.eval()
-    total, count = 0.0, 0.0
+    total, raw, count = 0.0, 0.0, 0.0
     try:
-        for batch in source.batches_in_order(batch_size):
+        for lo, batch in zip(
+            range(0, len(source), batch_size), source.batches_in_order(batch_size), strict=True
+        ):
             pred = generator.predict(batch)
             mask = batch["action_mask"][:, None, :] & batch["action_step_mask"][:, :, None]
-            total += float(((pred - batch["action"]) ** 2 * mask).sum())
+            sq = (pred - batch["action"]) ** 2 * mask
+            embs = [source.features[e].embodiment for e in source.index[lo : lo + len(pred), 0]]
+            var = torch.from_numpy(np.stack([source.normalizer.get("action", e).std for e in embs]) ** 2)
+            total += float(sq.sum())
+            raw += float((sq * var[:, None, :]).sum())
             count += float(mask.sum())
     finally:
         generator.train(was_training)
-    return {"val_mse": total / max(count, 1.0), "val_samples": float(len(source))}
+    n = max(count, 1.0)
+    return {"val_mse": total / n, "val_mse_raw": raw / n, "val_samples": float(len(source))}

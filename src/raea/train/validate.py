@@ -1,0 +1,144 @@
+"""Held-out validation of a RAEA run: the action-chunk error on demonstrations it never trained on.
+
+``raea validate --policy RUN --demos VAL`` (and ``raea train --val-demos VAL``) run every frame of the
+held-out demos through the generator, with retrieval as at inference (no query dropout; the run's own
+query mode and diversity rule), and report the masked MSE of the predicted H-step chunk, in normalised
+units (``val_mse``, those of the training loss) and in raw action units (``val_mse_raw``, the one to
+compare methods by). Settings are chosen on this, never on evaluation rollouts.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import tyro
+
+from raea.train.data import DemoBatchSource, cache_features, validation_mse
+
+
+def check_held_out(train: Any, val: Any) -> None:
+    """Raises ``ValueError`` if the two datasets share an episode (same task and collection seed)."""
+
+    def keys(ds: Any) -> set[tuple[str, int]]:
+        metas = map(ds.episode_meta, range(len(ds)))
+        return {(m["task"], m["seed"]) for m in metas if m.get("seed") is not None}
+
+    leaked = sorted(keys(train) & keys(val), key=str)
+    if leaked:
+        raise ValueError(
+            f"the validation demos share (task, seed) episode(s) {leaked[:5]} with the training demos"
+        )
+
+
+def validate(
+    generator: Any,
+    normalizer: Any,
+    retriever: Any | None,
+    encoder: Any,
+    cameras: list[str],
+    val_demos: str | Path,
+    cache: Path,
+    *,
+    query: str = "both",
+    seed: int = 0,
+    train_demos: Any | None = None,
+    progress: bool = True,
+) -> dict[str, float]:
+    """Validation metrics of a generator on ``val_demos`` (see the module docstring).
+
+    Args:
+        generator, normalizer, retriever, encoder, cameras: the run's parts (``retriever`` None for k = 0).
+        val_demos: LeRobot dataset of held-out demonstrations.
+        cache: feature cache root.
+        query: the run's retrieval query mode; seed: picks the instruction paraphrase of each sample.
+        train_demos: the training dataset, to refuse validation demos that overlap it.
+        progress: show the feature-caching bar.
+
+    Raises:
+        ValueError: the validation demos share an episode with ``train_demos``.
+    """
+    from raea.datasets.lerobot import LeRobotDataset
+
+    val_ds = LeRobotDataset(val_demos)
+    if train_demos is not None:
+        check_held_out(train_demos, val_ds)
+    features = cache_features(val_ds, encoder, cameras, Path(cache), progress=progress)
+    source = DemoBatchSource(
+        features, generator.config, normalizer, retriever, seed=seed, query=query, training=False
+    )
+    return validation_mse(generator, source)
+
+
+def validate_run(
+    run: str | Path,
+    val_demos: str | Path,
+    cache_dir: Path | None = None,
+    progress: bool = True,
+    encoder: Any | None = None,
+) -> dict:
+    """Validates a finished ``raea train`` run on ``val_demos``; the run's own demos must not overlap them.
+
+    ``encoder`` overrides the run's frozen encoders (tests); its identity must match the saved one.
+    """
+    from raea.datasets.lerobot import LeRobotDataset
+    from raea.encoders import default_cache_dir
+    from raea.policy.policy import RAEAPolicy
+
+    meta = (
+        json.loads((Path(run) / "config.json").read_text()) if (Path(run) / "config.json").is_file() else {}
+    )
+    if meta.get("policy_type") != "raea":
+        raise ValueError(
+            f"{run}: not a 'raea train' run (policy_type {meta.get('policy_type')!r}); baselines have no validation pass"
+        )
+    policy = RAEAPolicy.from_pretrained(run, encoder=encoder)
+    demos = meta.get("demos_path")
+    train = LeRobotDataset(demos) if demos and Path(demos).exists() else None
+    return validate(
+        policy.generator,
+        policy.normalizer,
+        policy.retriever,
+        policy.encoder,
+        policy.cameras,
+        val_demos,
+        cache_dir or default_cache_dir() / "features",
+        query=policy.query_mode,
+        seed=int(meta.get("seed", 0)),
+        train_demos=train,
+        progress=progress,
+    )
+
+
+@dataclass(frozen=True)
+class ValidateCmd:
+    """Held-out action-chunk error of a trained RAEA run.
+
+    Attributes:
+        policy: the run folder (from ``raea train``).
+        demos: held-out demonstrations of the run's tasks (never its training demos).
+        cache_dir: feature cache root (default: $RAEA_CACHE/features or ~/.cache/raea/features).
+        progress: show progress bars.
+    """
+
+    policy: Path
+    demos: Path
+    cache_dir: Path | None = None
+    progress: bool = True
+
+
+def cli(argv: list[str], prog: str) -> int:
+    """Entry point of ``raea validate``: prints the metrics as JSON."""
+    try:
+        cmd = tyro.cli(ValidateCmd, args=argv, prog=prog)
+        for path, what in ((cmd.policy, "--policy"), (cmd.demos, "--demos")):
+            if not path.exists():
+                raise FileNotFoundError(f"{what} {str(path)!r} does not exist")
+        print(json.dumps(validate_run(cmd.policy, cmd.demos, cmd.cache_dir, cmd.progress), indent=2))
+        return 0
+    except (ValueError, FileNotFoundError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
