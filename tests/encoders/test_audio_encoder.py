@@ -78,3 +78,21 @@ def test_resampling_and_bad_clips() -> None:
         to_whisper_rate(16000, np.zeros((10, 2), np.float32))
     with pytest.raises(EncoderError, match="positive"):
         to_whisper_rate(0, x)
+
+
+def test_spoken_instruction_modalities(
+    audio_encoder: AudioEncoder, text_encoder: TextEncoder, spoken: list
+) -> None:
+    """Paper Table 2's instruction modalities, with real espeak-ng speech and whisper."""
+    from raea.encoders.spoken import InstructionEncoder
+
+    text = InstructionEncoder("text", text_encoder).encode(INSTRUCTIONS)
+    audio = InstructionEncoder("audio", text_encoder, audio=audio_encoder).encode(INSTRUCTIONS)
+    both = InstructionEncoder("text+audio", text_encoder, audio=audio_encoder).encode(INSTRUCTIONS)
+    np.testing.assert_allclose(text, text_encoder.encode(INSTRUCTIONS), atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(both, axis=1), 1.0, atol=1e-5)
+    # espeak-ng at speed 165 + tiny.en hears "push them up and down from above": cosine 0.63 to the text
+    for i in range(2):  # the spoken vector lies near the written one, and the fused one between them
+        assert audio[i] @ text[i] > 0.5
+        assert both[i] @ text[i] >= audio[i] @ text[i] - 1e-6
+        assert audio[i] @ text[1 - i] < audio[i] @ text[i]

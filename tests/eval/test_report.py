@@ -66,4 +66,4 @@ def test_partial_report_says_what_is_left(tmp_path):
 def test_modality_ablation_table_appears(tmp_path):
     cells = [_cell("raea", "hammer-v3", 0, 8), _cell("raea-query-text", "hammer-v3", 0, 3)]
     text = _report(tmp_path, cells)
-    assert "retrieval-query modality (paper Table 2" in text and "| raea-query-text |" in text
+    assert "query and instruction modalities (paper Table 2" in text and "| raea-query-text |" in text

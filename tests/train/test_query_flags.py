@@ -229,3 +229,35 @@ def test_cli_parses_the_flags(tmp_path) -> None:
     argv = ["--demos", str(tmp_path), "--out", str(tmp_path / "r"), "--query", "image", "--diversity", "1"]
     cmd = tyro.cli(TrainCmd, args=argv)
     assert cmd.query == "image" and cmd.diversity_threshold is None
+
+
+def test_instruction_modality_reaches_training_and_the_policy(world, monkeypatch) -> None:
+    """--instruction text+audio: the paraphrase vectors of training and inference are the fused ones."""
+    from raea.encoders.spoken import InstructionEncoder
+
+    root, enc, _, _ = world
+    heard = np.zeros(enc.encoders["text"].dim, np.float32)
+    heard[0] = 1.0  # every spoken instruction "sounds like" the first axis
+
+    monkeypatch.setattr(InstructionEncoder, "_spoken", lambda self, texts: np.tile(heard, (len(texts), 1)))
+    captured: list[np.ndarray] = []
+    original = DemoBatchSource.__init__
+
+    def spy(self, features, *a, **kw):
+        captured.extend(f.instr for f in features)
+        original(self, features, *a, **kw)
+
+    monkeypatch.setattr(DemoBatchSource, "__init__", spy)
+    cmd = _cmd(world, "run-text-audio", instruction="text+audio")
+    run_training(cmd, encoder=enc)
+    assert json.loads((cmd.out / "config.json").read_text())["instruction"] == "text+audio"
+    texts = enc.encoders["text"].encode([INSTRUCTION])[0]
+    fused = (texts + heard) / np.linalg.norm(texts + heard)
+    assert any(np.allclose(v, fused, atol=1e-5) for instr in captured for v in instr)
+    assert not any(np.allclose(v, texts, atol=1e-5) for instr in captured for v in instr)
+
+    policy = RAEAPolicy.from_pretrained(cmd.out, encoder=enc)
+    assert policy.instruction_mode == "text+audio"
+    np.testing.assert_allclose(policy._instruction_vector(INSTRUCTION), fused, atol=1e-5)
+    with pytest.raises(ValueError, match="--instruction"):
+        _cmd(world, "bad", instruction="speech")

@@ -201,7 +201,7 @@ def write_report(
                 table = _table(rows, methods, tasks, min(demos_list))
                 title = {
                     "status": "status information (paper Table 3)",
-                    "modality": "retrieval-query modality (paper Table 2, the modalities Meta-World gives)",
+                    "modality": "query and instruction modalities (paper Table 2, the modalities Meta-World gives)",
                 }
                 md += [f"## Ablation: {title.get(name, name)}, {min(demos_list)} demos", "", table, ""]
     vids = _videos(cells, work, out)

@@ -37,13 +37,16 @@ METHODS: dict[str, tuple[str, ...]] = {
     # paper Table 2, the modalities Meta-World gives: which inputs form the retrieval query
     "raea-query-text": ("train", "--bank", "{bank}", "--query", "text"),
     "raea-query-image": ("train", "--bank", "{bank}", "--query", "image"),
+    # ... and which modality carries the instruction (spoken by espeak-ng, heard by whisper)
+    "raea-instr-text-audio": ("train", "--bank", "{bank}", "--instruction", "text+audio"),
+    "raea-instr-audio": ("train", "--bank", "{bank}", "--instruction", "audio"),
 }
 """How each method is trained; ``{bank}`` is replaced by the bank folder."""
 
 MAIN_METHODS = ("raea", "bc", "mlp", "vinn")
 ABLATIONS = {
     "status": ("raea", "raea-no-proprio", "raea-no-action-proprio"),
-    "modality": ("raea", "raea-query-text", "raea-query-image"),
+    "modality": ("raea", "raea-query-text", "raea-query-image", "raea-instr-text-audio", "raea-instr-audio"),
 }
 
 
@@ -136,7 +139,13 @@ PRESETS: dict[str, Preset] = {
         bank_tasks=(),
         bank_episodes=20,
         methods=MAIN_METHODS,
-        ablations=("raea-no-proprio", "raea-no-action-proprio", "raea-query-text", "raea-query-image"),
+        ablations=(
+            "raea-no-proprio",
+            "raea-no-action-proprio",
+            "raea-query-text",
+            "raea-query-image",
+            "raea-instr-text-audio",
+        ),
         ablation_seeds=3,
     ),
 }

@@ -106,6 +106,7 @@ class RAEAPolicy:
         self.meta = dict(meta or {})
         self.n_action_steps, self.include, self.exclude = n, include, exclude
         self._instr_cache: dict[str, np.ndarray] = {}
+        self._instr_encoder: Any = None
         generator.eval()  # inference by default; call policy.generator.train() to train through forward()
         self.reset()
 
@@ -153,10 +154,19 @@ class RAEAPolicy:
         """
         return not self._queue
 
+    @property
+    def instruction_mode(self) -> str:
+        """The instruction modality the run was trained with (config.json ``instruction``; default ``"text"``)."""
+        return str(self.meta.get("instruction", "text"))
+
     def _instruction_vector(self, instruction: str) -> np.ndarray:
         vec = self._instr_cache.get(instruction)
         if vec is None:
-            vec = np.asarray(self.encoder.encoders["text"].encode([instruction]), np.float32)[0]
+            if self._instr_encoder is None:
+                from raea.encoders.spoken import InstructionEncoder
+
+                self._instr_encoder = InstructionEncoder(self.instruction_mode, self.encoder.encoders["text"])
+            vec = self._instr_encoder.encode([instruction])[0]
             self._instr_cache[instruction] = vec
         return vec
 
@@ -263,12 +273,15 @@ class RAEAPolicy:
         mine = json.loads(json.dumps(encoder.identity()))
         if saved and mine != saved:
             raise ValueError(f"{folder}: the policy was trained with encoders {saved}, but got {mine}")
+        from raea.encoders.spoken import INSTRUCTION_MODES
+        from raea.policy.configuration_raea import _choice
+        from raea.train.data import QUERY_MODES
+
+        config_path = Path(folder) / CONFIG_FILE
+        _choice(f"{config_path}: instruction", str(meta.get("instruction", "text")), INSTRUCTION_MODES)
         retriever = None
         if generator.config.retrieval:
-            from raea.policy.configuration_raea import _choice
-            from raea.train.data import QUERY_MODES
-
-            _choice(f"{Path(folder) / CONFIG_FILE}: query", str(meta.get("query", "both")), QUERY_MODES)
+            _choice(f"{config_path}: query", str(meta.get("query", "both")), QUERY_MODES)
             retriever = _open_retriever(folder, meta, bank, encoder)
         return cls(
             generator,

@@ -23,6 +23,7 @@ import torch
 import tyro
 
 from raea.atomic import write_json_atomic
+from raea.encoders.spoken import INSTRUCTION_MODES
 from raea.policy.configuration_raea import CROSS_ATTENTION_CHOICES, STATUS_CHOICES, RAEAConfig, _choice
 from raea.policy.modeling_raea import RAEAGenerator, param_count
 from raea.policy.policy import CONFIG_FILE, STATS_FILE, bank_identity, save_generator
@@ -32,6 +33,7 @@ from raea.train.data import (
     cache_features,
     dataset_fingerprint,
     demo_normalizer,
+    with_instruction_modality,
 )
 from raea.train.trainer import TrainConfig, Trainer, get_preset
 from raea.train.validate import validate
@@ -58,6 +60,8 @@ class TrainCmd:
         query: retrieval query: "both" (instruction + observation at the first frame, then observation;
             the paper's), "text" (the instruction at every step) or "image" (the observation at every step).
         diversity: the retriever's diversity threshold (paper: 0.9); a value >= 1 turns the rule off.
+        instruction: instruction modality (paper Table 2): "text" (default), "audio" (spoken by espeak-ng,
+            heard by whisper, text-encoded) or "text+audio" (both vectors, summed and normalised).
         val_demos: held-out demonstrations of the same tasks; after training, the action-chunk MSE on them
             (no query dropout) goes into train_summary.json as ``val_mse``. Choose settings on this, never
             on evaluation rollouts.
@@ -83,6 +87,7 @@ class TrainCmd:
     status: str = "all"
     query: str = "both"
     diversity: float = 0.9
+    instruction: str = "text"
     val_demos: Path | None = None
     batch_size: int = 32
     d_model: int = 64
@@ -98,6 +103,7 @@ class TrainCmd:
         _choice("--cross-attention", self.cross_attention, CROSS_ATTENTION_CHOICES)
         _choice("--status", self.status, STATUS_CHOICES)
         _choice("--query", self.query, QUERY_MODES)
+        _choice("--instruction", self.instruction, INSTRUCTION_MODES)
         if not self.diversity >= -1.0:  # NaN fails too
             raise ValueError(f"--diversity must be >= -1 (>= 1 turns the rule off), got {self.diversity}")
         if self.k < 0:
@@ -172,6 +178,7 @@ def _run_meta(
         "embodiment": dataset.embodiment.to_dict(),
         "retriever": {k: v for k, v in asdict(rcfg).items() if k != "k"},
         "query": cmd.query,
+        "instruction": cmd.instruction,
         "n_action_steps": cmd.chunk,
         "seed": cmd.seed,
         "train": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cmd).items()},
@@ -191,6 +198,7 @@ def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
     encoder = encoder if encoder is not None else _load_encoder(bank)
     cache = cmd.cache_dir or default_cache_dir() / "features"
     features = cache_features(dataset, encoder, cameras, Path(cache), progress=cmd.progress)
+    features = with_instruction_modality(features, dataset, cmd.instruction, encoder.encoders["text"])
     config = _generator_config(cmd, features, bank, cameras)
     normalizer = demo_normalizer(features, bank)
     rcfg = RetrieverConfig(k=max(config.k, 1), diversity_threshold=cmd.diversity_threshold)
@@ -230,6 +238,7 @@ def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
             cmd.val_demos,
             Path(cache),
             query=cmd.query,
+            instruction=cmd.instruction,
             seed=cmd.seed,
             train_demos=dataset,
             progress=cmd.progress,

@@ -217,6 +217,33 @@ def cache_features(
     return out
 
 
+def with_instruction_modality(
+    features: list[EpisodeFeatures], dataset: Any, mode: str, text_encoder: Any
+) -> list[EpisodeFeatures]:
+    """``features`` with each paraphrase's vector in instruction modality ``mode`` (paper Table 2).
+
+    ``mode`` is one of :data:`raea.encoders.spoken.INSTRUCTION_MODES`; ``"text"`` returns ``features``
+    unchanged. ``features[i]`` must come from ``dataset`` episode ``i`` (as :func:`cache_features` returns
+    them); the paraphrase strings are read from its metadata.
+    """
+    if mode == "text":
+        return features
+    from dataclasses import replace
+
+    from raea.encoders.spoken import InstructionEncoder
+
+    enc = InstructionEncoder(mode, text_encoder)
+    out = []
+    for i, f in enumerate(features):
+        texts = list(dataset.episode_meta(i)["instructions"])
+        if len(texts) != len(f.instr):
+            raise ValueError(
+                f"episode {f.episode_id}: {len(texts)} instructions but {len(f.instr)} cached vectors"
+            )
+        out.append(replace(f, instr=enc.encode(texts)))
+    return out
+
+
 def _bank_groups(bank: Any) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
     pay = bank.payload(np.arange(len(bank)))
     groups = {}

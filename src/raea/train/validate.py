@@ -17,7 +17,7 @@ from typing import Any
 
 import tyro
 
-from raea.train.data import DemoBatchSource, cache_features, validation_mse
+from raea.train.data import DemoBatchSource, cache_features, validation_mse, with_instruction_modality
 
 
 def check_held_out(train: Any, val: Any) -> None:
@@ -44,6 +44,7 @@ def validate(
     cache: Path,
     *,
     query: str = "both",
+    instruction: str = "text",
     seed: int = 0,
     train_demos: Any | None = None,
     progress: bool = True,
@@ -54,7 +55,7 @@ def validate(
         generator, normalizer, retriever, encoder, cameras: the run's parts (``retriever`` None for k = 0).
         val_demos: LeRobot dataset of held-out demonstrations.
         cache: feature cache root.
-        query: the run's retrieval query mode; seed: picks the instruction paraphrase of each sample.
+        query: the run's retrieval query mode; instruction: its instruction modality; seed: picks the instruction paraphrase of each sample.
         train_demos: the training dataset, to refuse validation demos that overlap it.
         progress: show the feature-caching bar.
 
@@ -67,6 +68,7 @@ def validate(
     if train_demos is not None:
         check_held_out(train_demos, val_ds)
     features = cache_features(val_ds, encoder, cameras, Path(cache), progress=progress)
+    features = with_instruction_modality(features, val_ds, instruction, encoder.encoders["text"])
     source = DemoBatchSource(
         features, generator.config, normalizer, retriever, seed=seed, query=query, training=False
     )
@@ -107,6 +109,7 @@ def validate_run(
         val_demos,
         cache_dir or default_cache_dir() / "features",
         query=policy.query_mode,
+        instruction=str(meta.get("instruction", "text")),
         seed=int(meta.get("seed", 0)),
         train_demos=train,
         progress=progress,
