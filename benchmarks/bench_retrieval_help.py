@@ -13,14 +13,15 @@ demos' stats), to compare with trained policies. Also: which bank tasks are retr
 
 ``variants``: trains BC (k = 0) and RAEA variants on the training demos of each task with
 ``raea train --val-demos`` and tabulates the held-out action-chunk MSE (``val_mse_raw``, raw action units;
-runs trained before that metric existed are re-validated with ``raea validate``). Variants: ``--diversity``,
-``--query``, and a "same-task bank" (the bank is the task's own larger demo set; own episode excluded in
-training), which tells whether the fusion can use relevant fragments when they exist.
+runs trained before that metric existed are re-validated with ``raea validate``). Variants:
+``--diversity``, ``--query``, ``--cross-attention literal``, ``--instruction text+audio``, and a
+"same-task bank" (the bank is the task's own larger demo set; own episode excluded in training), which
+tells whether the fusion can use relevant fragments when they exist.
 
     .venv/bin/python benchmarks/bench_retrieval_help.py content --work out/reproduce-metaworld-paper \\
         --val out/val --out benchmarks/results/retrieval_help_content.json
     .venv/bin/python benchmarks/bench_retrieval_help.py variants --work out/reproduce-metaworld-paper \\
-        --val out/val --tasks assembly-v3,bin-picking-v3,hammer-v3 --steps 2000 \\
+        --val out/val --tasks assembly-v3,button-press-topdown-v3,hammer-v3 --steps 2000 \\
         --out benchmarks/results/retrieval_help_variants.json
 
 ``--val DIR`` holds one LeRobot dataset per task (``DIR/<task>``), e.g. made with
@@ -169,6 +170,8 @@ VARIANTS: dict[str, list[str]] = {
     "raea-query-text": ["--bank", "{bank}", "--query", "text"],
     "raea-query-image": ["--bank", "{bank}", "--query", "image"],
     "raea-same-task-bank": ["--bank", "{same}", "--diversity", "1"],
+    "raea-literal": ["--bank", "{bank}", "--cross-attention", "literal"],
+    "raea-text-audio": ["--bank", "{bank}", "--instruction", "text+audio"],
 }
 
 
