@@ -27,15 +27,14 @@ def _constant_gripper_demos(root):
     return root
 
 
+def _features(tmp_path, enc):
+    ds = LeRobotDataset(_constant_gripper_demos(tmp_path / "demos"))
+    return cache_features(ds, enc, list(CAMS), tmp_path / "c", progress=False)
+
+
 def test_bank_fragments_use_the_banks_stats(tmp_path):
     enc = fake_encoder()
-    feats = cache_features(
-        LeRobotDataset(_constant_gripper_demos(tmp_path / "demos")),
-        enc,
-        list(CAMS),
-        tmp_path / "c",
-        progress=False,
-    )
+    feats = _features(tmp_path, enc)
     bank = MemoryBank.open(build_toy_bank(tmp_path / "bank", enc))
     norm = demo_normalizer(feats, bank)
     g = EMB.action_dim - 1  # the gripper dim in padded space
@@ -64,12 +63,6 @@ def test_bank_fragments_use_the_banks_stats(tmp_path):
 
 def test_without_a_bank_retrieved_is_the_same_normaliser(tmp_path):
     enc = fake_encoder()
-    feats = cache_features(
-        LeRobotDataset(_constant_gripper_demos(tmp_path / "demos")),
-        enc,
-        list(CAMS),
-        tmp_path / "c",
-        progress=False,
-    )
+    feats = _features(tmp_path, enc)
     norm = demo_normalizer(feats)
     assert norm.retrieved() is norm and "@retrieved" not in norm.to_dict()
