@@ -65,3 +65,18 @@ def test_unknown_preset_and_method_are_refused():
         ReproduceConfig(preset="quik")
     with pytest.raises(ValueError, match="did you mean 'raea'"):
         ReproduceConfig(methods="rae")
+
+
+def test_paper_plan_is_seed_major_then_ablations(tmp_path):
+    from raea.eval.reproduce import plan
+
+    groups = plan(PRESETS["paper"], tmp_path)
+    labels = [g for g, _ in groups]
+    assert labels[:3] == ["seed 0, 10 demos", "seed 0, 25 demos", "seed 1, 10 demos"]
+    assert labels[-3:] == ["ablations, seed 0", "ablations, seed 1", "ablations, seed 2"]
+    assert len(groups) == 5 * 2 + 3
+    first = groups[0][1]
+    assert {j.method for j in first} == {"raea", "bc", "mlp", "vinn"} and len(first) == 20
+    assert all(j.demos == 10 and j.seed == 0 for j in first)
+    ablation = groups[-1][1]
+    assert {j.demos for j in ablation} == {10} and len(ablation) == 5 * len(PRESETS["paper"].ablations)
