@@ -84,7 +84,7 @@ def test_worker_loads_policies_lazily_and_keeps_the_most_recent(
     order = [expert_run, expert_run, random_run, other, expert_run]
     try:
         for run in order:
-            job = RolloutJob(str(run), (), 64, key, 0, 0, 1_000_000_000, "Open the drawer.", None, None)
+            job = RolloutJob(str(run), (), 64, None, key, 0, 0, 1_000_000_000, "Open the drawer.", None, None)
             worker.run(job)
             assert len(worker.policies) <= POLICIES_PER_WORKER
     finally:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from raea.eval.cells import CellKey, CellParams, CellResult, RolloutRecord
 from raea.eval.report import write_report
-from raea.eval.reproduce import ABLATIONS, PRESETS
+from raea.eval.reproduce import ABLATIONS, METHOD_NOTES, PRESETS
 
 
 def _cell(method: str, task: str, seed: int, successes: int, n: int = 10, demos: int = 10) -> CellResult:
@@ -25,6 +25,7 @@ def _report(tmp_path: Path, cells: list[CellResult], progress=None) -> str:
         out=out,
         main_methods=("raea", "bc"),
         ablations=ABLATIONS,
+        notes=METHOD_NOTES,
         progress=progress,
     )
     return path.read_text()
@@ -66,4 +67,7 @@ def test_partial_report_says_what_is_left(tmp_path):
 def test_modality_ablation_table_appears(tmp_path):
     cells = [_cell("raea", "hammer-v3", 0, 8), _cell("raea-query-text", "hammer-v3", 0, 3)]
     text = _report(tmp_path, cells)
-    assert "query and instruction modalities (paper Table 2" in text and "| raea-query-text |" in text
+    assert "query, instruction and observation modalities (paper Table 2" in text
+    assert "| raea-query-text |" in text
+    assert f"- `raea-query-text`: {METHOD_NOTES['raea-query-text']}" in text  # the legend
+    assert "raea-obs-video`" not in text  # only the methods present

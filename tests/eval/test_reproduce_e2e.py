@@ -47,7 +47,7 @@ def test_rerun_skips_finished_work(smoke, capsys):
     after = {p: p.stat().st_mtime_ns for p in (work / "eval" / "cells").rglob("*.json")}
     assert before == after  # no cell recomputed
     assert "[reproduce] raea train" not in capsys.readouterr().err
-    assert len(load_cells(work / "eval")) == 2
+    assert len([c for c in load_cells(work / "eval") if c.key.method in ("raea", "bc")]) == 2
 
 
 def test_bank_never_holds_an_evaluated_task():
@@ -80,3 +80,46 @@ def test_paper_plan_is_seed_major_then_ablations(tmp_path):
     assert all(j.demos == 10 and j.seed == 0 for j in first)
     ablation = groups[-1][1]
     assert {j.demos for j in ablation} == {10} and len(ablation) == 5 * len(PRESETS["paper"].ablations)
+
+
+def test_point_cloud_methods_get_point_cloud_demos(tmp_path, monkeypatch):
+    """Only the demo count the point-cloud ablation trains at is collected again, with --pointcloud."""
+    from dataclasses import replace
+
+    from raea.eval import reproduce
+
+    calls: list[list[str]] = []
+    monkeypatch.setattr(reproduce, "_raea", lambda args: calls.append(list(args)))
+    preset = replace(PRESETS["paper"], tasks=("hammer-v3",))
+    reproduce.collect_stage(preset, tmp_path, workers=2)
+    outs = [c[c.index("--out") + 1] for c in calls if c[0] == "collect" and "hammer-v3" in c]
+    assert outs == [
+        str(tmp_path / "demos" / d) for d in ("hammer-v3-10", "hammer-v3-10-pointcloud", "hammer-v3-25")
+    ]
+    cloud = [c for c in calls if "--pointcloud" in c]
+    assert len(cloud) == 1 and cloud[0][cloud[0].index("--seed") + 1] == str(reproduce.DEMO_SEED)
+    assert reproduce.needs_pointcloud("raea-obs-pointcloud") and not reproduce.needs_pointcloud(
+        "raea-obs-video"
+    )
+    job = reproduce.Job("raea-obs-pointcloud", "hammer-v3", 10, 0, tmp_path / "run")
+    monkeypatch.setattr(reproduce, "_label", lambda *a: None)
+    job.run.mkdir()
+    reproduce.train_job(preset, tmp_path, job, threads=1)
+    assert calls[-1][calls[-1].index("--demos") + 1] == str(tmp_path / "demos" / "hammer-v3-10-pointcloud")
+    assert calls[-1][calls[-1].index("--observation") + 1] == "image+pointcloud"
+
+
+def test_point_cloud_and_video_observations_end_to_end(smoke):
+    """The Table 2 observation rows through the real loop: point-cloud demos, training, rollouts with clouds."""
+    work, _, args = smoke
+    report = work.parent / "report-observation"
+    extra = ["--methods", "raea-obs-pointcloud,raea-obs-video", "--report", str(report)]
+    assert main(args + extra) == 0
+    assert (work / "demos" / "drawer-open-v3-2-pointcloud" / "meta" / "info.json").is_file()
+    cfg = json.loads(
+        (work / "runs" / "raea-obs-pointcloud" / "drawer-open-v3-2-seed0" / "config.json").read_text()
+    )
+    assert cfg["pointcloud_points"] == 1024 and cfg["generator"]["use_pointcloud"]
+    rows = json.loads((report / "summary.json").read_text())
+    assert {r["method"] for r in rows} == {"raea-obs-pointcloud", "raea-obs-video"}
+    assert all(r["rollouts"] == 2 for r in rows)

@@ -142,12 +142,16 @@ class PointCloudEncoder:
         """The depth views of each cloud, ``(B, V, R, R, 3)`` uint8 (for inspection and tests)."""
         return np.stack([render_views(check_cloud(c, i), self.config) for i, c in enumerate(clouds)])
 
-    def encode(self, clouds: Sequence[np.ndarray]) -> np.ndarray:
-        """Encodes a list of ``(N, 3)`` clouds (N may differ) into ``(B, 1280)`` unit rows."""
+    def encode_views(self, clouds: Sequence[np.ndarray]) -> np.ndarray:
+        """One unit vector per depth view: ``(B, V, 1280)`` (the generator's point-cloud tokens)."""
         items = list(clouds)
         if not items:
             raise EncoderError("point-cloud encoder got an empty list of clouds")
         views = self.render(items)  # (B, V, R, R, 3)
         b, v = views.shape[:2]
         flat = self.image.encode(views.reshape(b * v, *views.shape[2:]))  # (B*V, 1280), unit rows
-        return l2_normalize(flat.reshape(b, v, -1).mean(axis=1))
+        return flat.reshape(b, v, -1)
+
+    def encode(self, clouds: Sequence[np.ndarray]) -> np.ndarray:
+        """Encodes a list of ``(N, 3)`` clouds (N may differ) into ``(B, 1280)`` unit rows."""
+        return l2_normalize(self.encode_views(clouds).mean(axis=1))

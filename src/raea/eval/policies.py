@@ -77,6 +77,8 @@ class RunConfig:
         policy_type: one of :data:`POLICY_TYPES`.
         cameras: cameras the policy expects, in order (may be empty for state-based policies).
         image_size: rendered image side the policy expects.
+        pointcloud_points: points per cloud the policy expects in each observation, or ``None`` (it reads
+            no point cloud).
         train_tasks: tasks the policy was trained on.
         bank_path: the memory bank the policy retrieves from, or ``None``.
         demos_path: the demonstration dataset it was trained on, or ``None``.
@@ -91,6 +93,7 @@ class RunConfig:
     policy_type: str
     cameras: tuple[str, ...]
     image_size: int
+    pointcloud_points: int | None
     train_tasks: tuple[str, ...]
     bank_path: Path | None
     demos_path: Path | None
@@ -148,6 +151,7 @@ def read_run_config(run_dir: str | Path) -> RunConfig:
         policy_type=ptype,
         cameras=tuple(str(c) for c in cfg.get("cameras", ())),
         image_size=int(cfg.get("image_size", 128)),
+        pointcloud_points=None if cfg.get("pointcloud_points") is None else int(cfg["pointcloud_points"]),
         train_tasks=tuple(str(t) for t in cfg.get("train_tasks", ())),
         bank_path=_optional_path(run_dir, cfg.get("bank_path")),
         demos_path=_optional_path(run_dir, cfg.get("demos_path", cfg.get("demos"))),

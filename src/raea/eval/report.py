@@ -165,9 +165,13 @@ def write_report(
     out: Path,
     main_methods: Sequence[str],
     ablations: Mapping[str, Sequence[str]],
+    notes: Mapping[str, str] | None = None,
     progress: Mapping[str, Sequence[str]] | None = None,
 ) -> Path:
-    """Writes ``out/report.md`` (+ ``summary.json``, bar charts, videos) from evaluation cells."""
+    """Writes ``out/report.md`` (+ ``summary.json``, bar charts, videos) from evaluation cells.
+
+    ``notes`` maps a method to what it changes; each ablation table is followed by those of its methods.
+    """
     out.mkdir(parents=True, exist_ok=True)
     outcomes = [c.outcome() for c in cells]
     rows = summarise(outcomes)
@@ -201,9 +205,14 @@ def write_report(
                 table = _table(rows, methods, tasks, min(demos_list))
                 title = {
                     "status": "status information (paper Table 3)",
-                    "modality": "query and instruction modalities (paper Table 2, the modalities Meta-World gives)",
+                    "modality": "query, instruction and observation modalities (paper Table 2, the modalities "
+                    "Meta-World gives)",
                 }
                 md += [f"## Ablation: {title.get(name, name)}, {min(demos_list)} demos", "", table, ""]
+                legend = [
+                    f"- `{m}`: {(notes or {})[m]}" for m in methods if m in present and m in (notes or {})
+                ]
+                md += [*legend, ""] if legend else []
     vids = _videos(cells, work, out)
     if vids:
         md += ["## Rollout videos", ""]

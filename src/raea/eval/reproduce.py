@@ -40,13 +40,38 @@ METHODS: dict[str, tuple[str, ...]] = {
     # ... and which modality carries the instruction (spoken by espeak-ng, heard by whisper)
     "raea-instr-text-audio": ("train", "--bank", "{bank}", "--instruction", "text+audio"),
     "raea-instr-audio": ("train", "--bank", "{bank}", "--instruction", "audio"),
+    # ... and what the main branch observes besides the camera images (point clouds from the cameras' depth)
+    "raea-obs-pointcloud": ("train", "--bank", "{bank}", "--observation", "image+pointcloud"),
+    "raea-obs-video": ("train", "--bank", "{bank}", "--observation", "image+video"),
 }
 """How each method is trained; ``{bank}`` is replaced by the bank folder."""
+
+METHOD_NOTES: dict[str, str] = {
+    "raea": "query: instruction + observation at the first frame, then observation (the paper's rule); "
+    "instruction: text; observation: image",
+    "raea-query-text": "query: the instruction at every step",
+    "raea-query-image": "query: the observation at every step",
+    "raea-instr-text-audio": "instruction: text + audio (espeak-ng speech heard by whisper tiny.en)",
+    "raea-instr-audio": "instruction: audio only",
+    "raea-obs-pointcloud": "observation: image + point cloud (fused from the cameras' depth; 3 depth-view tokens)",
+    "raea-obs-video": "observation: image + video (pooled vectors of the 4 frames 4, 8, 12, 16 steps back)",
+    "raea-no-proprio": "retrieved fragments without proprioception",
+    "raea-no-action-proprio": "retrieved fragments without actions and proprioception",
+}
+"""What each ablation changes against ``raea`` (the report's legend)."""
 
 MAIN_METHODS = ("raea", "bc", "mlp", "vinn")
 ABLATIONS = {
     "status": ("raea", "raea-no-proprio", "raea-no-action-proprio"),
-    "modality": ("raea", "raea-query-text", "raea-query-image", "raea-instr-text-audio", "raea-instr-audio"),
+    "modality": (
+        "raea",
+        "raea-query-text",
+        "raea-query-image",
+        "raea-instr-text-audio",
+        "raea-instr-audio",
+        "raea-obs-pointcloud",
+        "raea-obs-video",
+    ),
 }
 
 
@@ -145,6 +170,8 @@ PRESETS: dict[str, Preset] = {
             "raea-query-text",
             "raea-query-image",
             "raea-instr-text-audio",
+            "raea-obs-pointcloud",
+            "raea-obs-video",
         ),
         ablation_seeds=3,
     ),
@@ -253,16 +280,32 @@ def bank_tasks(p: Preset) -> list[str]:
     return tasks
 
 
+def needs_pointcloud(method: str) -> bool:
+    """Whether ``method`` observes point clouds, so its demos must hold them."""
+    args = METHODS[method]
+    return "--observation" in args and "pointcloud" in args[args.index("--observation") + 1]
+
+
+def demos_dir(work: Path, task: str, demos: int, method: str) -> Path:
+    """The target demos ``method`` trains on: ``demos/<task>-<n>``, or ``...-pointcloud`` for point-cloud
+    methods (the same episodes, same seeds, collected again with their point clouds)."""
+    return work / "demos" / (f"{task}-{demos}" + ("-pointcloud" if needs_pointcloud(method) else ""))
+
+
 def collect_stage(p: Preset, work: Path, workers: int) -> None:
     """Target demos per (task, demos) and the bank's demos; each collection resumes by itself."""
     common = ["--cameras", p.cameras, "--size", str(p.size), "--workers", str(workers)]
+    counts = {n: set(p.methods) for n in p.demos}
+    if p.ablations:
+        counts[min(p.demos)] |= set(p.ablations)
     for task in p.tasks:
-        for n in p.demos:
-            out = work / "demos" / f"{task}-{n}"
-            _raea(
-                ["collect", "metaworld", "--tasks", task, "--episodes", str(n), "--out", str(out)]
-                + ["--seed", str(DEMO_SEED), *common]
-            )
+        for n, methods in counts.items():
+            for cloud in sorted({needs_pointcloud(m) for m in methods}):
+                out = demos_dir(work, task, n, "raea-obs-pointcloud" if cloud else "raea")
+                _raea(
+                    ["collect", "metaworld", "--tasks", task, "--episodes", str(n), "--out", str(out)]
+                    + ["--seed", str(DEMO_SEED), *common, *(["--pointcloud"] if cloud else [])]
+                )
     _raea(
         ["collect", "metaworld", "--tasks", ",".join(bank_tasks(p)), "--episodes", str(p.bank_episodes)]
         + ["--out", str(work / "bank-demos"), "--seed", str(BANK_SEED), *common]
@@ -313,7 +356,7 @@ def train_job(p: Preset, work: Path, job: Job, threads: int | None) -> None:
     if (job.run / DONE_MARKER).exists():
         return
     cmd = [a.format(bank=work / "bank") for a in METHODS[job.method]]
-    cmd += ["--demos", str(work / "demos" / f"{job.task}-{job.demos}"), "--out", str(job.run)]
+    cmd += ["--demos", str(demos_dir(work, job.task, job.demos, job.method)), "--out", str(job.run)]
     cmd += ["--seed", str(job.seed)]
     if p.steps is not None and job.method != "vinn":
         cmd += ["--steps", str(p.steps)]
@@ -381,6 +424,7 @@ def run(cfg: ReproduceConfig) -> int:
             out=cfg.report_dir,
             main_methods=p.methods,
             ablations=ABLATIONS,
+            notes=METHOD_NOTES,
             progress=progress,
         )
     print(report.read_text())

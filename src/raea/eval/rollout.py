@@ -135,12 +135,13 @@ def run_episode(
 class RolloutJob:
     """One rollout to run: which policy run and cell it belongs to, its seeds, instruction and video path.
 
-    ``cameras`` and ``image_size`` come from the run's config (the cameras the policy sees).
+    ``cameras``, ``image_size`` and ``pointcloud_points`` come from the run's config (what the policy sees).
     """
 
     run_dir: str
     cameras: tuple[str, ...]
     image_size: int
+    pointcloud_points: int | None
     cell: CellKey
     seed_index: int
     rollout_index: int
@@ -156,7 +157,7 @@ class _Worker:
     def __init__(self, max_steps: int, lazy_render: bool = True) -> None:
         self.max_steps, self.lazy_render = max_steps, lazy_render
         self.policies: OrderedDict[str, Policy] = OrderedDict()
-        self.envs: OrderedDict[tuple[str, tuple[str, ...], int], Any] = OrderedDict()
+        self.envs: OrderedDict[tuple[str, tuple[str, ...], int, int | None], Any] = OrderedDict()
 
     def policy(self, run_dir: str) -> Policy:
         if run_dir in self.policies:
@@ -167,24 +168,32 @@ class _Worker:
         policy = self.policies[run_dir] = load_policy(run_dir)
         return policy
 
-    def env(self, task: str, cameras: tuple[str, ...], image_size: int) -> Any:
+    def env(self, task: str, cameras: tuple[str, ...], image_size: int, points: int | None = None) -> Any:
         from raea.sim.metaworld import MetaWorldEnv
 
-        key = (task, cameras, image_size)
+        key = (task, cameras, image_size, points)
         if key in self.envs:
             self.envs.move_to_end(key)
             return self.envs[key]
         while len(self.envs) >= ENVS_PER_WORKER:
             self.envs.popitem(last=False)[1].close()
         cams = cameras or DEFAULT_VIDEO_CAMERAS
-        env = self.envs[key] = MetaWorldEnv(task, cameras=cams, size=image_size, render=bool(cameras))
+        cloud = points is not None and bool(cameras)
+        env = self.envs[key] = MetaWorldEnv(
+            task,
+            cameras=cams,
+            size=image_size,
+            render=bool(cameras),
+            pointcloud=cloud,
+            pointcloud_points=points if cloud and points is not None else 1024,
+        )
         return env
 
     def run(self, job: RolloutJob) -> RolloutRecord:
         record = job.video_path is not None
         cams = job.cameras or (DEFAULT_VIDEO_CAMERAS if record else ())
         policy = self.policy(job.run_dir)
-        env = self.env(job.cell.task, cams, job.image_size)
+        env = self.env(job.cell.task, cams, job.image_size, job.pointcloud_points if job.cameras else None)
         ep = run_episode(
             policy,
             env,
@@ -270,6 +279,7 @@ def _jobs_for(run: _RunPlan, key: CellKey, out: Path, videos: int) -> list[Rollo
                     run.run_dir,
                     run.cfg.cameras,
                     run.cfg.image_size,
+                    run.cfg.pointcloud_points,
                     key,
                     s,
                     r,

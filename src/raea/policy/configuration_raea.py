@@ -25,6 +25,8 @@ Status = Literal["all", "no_proprio", "no_action_proprio"]
 
 CROSS_ATTENTION_CHOICES: tuple[str, ...] = ("literal", "standard")
 STATUS_CHOICES: tuple[str, ...] = ("all", "no_proprio", "no_action_proprio")
+OBSERVATION_MODALITIES: tuple[str, ...] = ("image", "pointcloud", "video")
+DEFAULT_VIDEO_FRAMES = 4
 
 
 def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
@@ -37,6 +39,25 @@ def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
 def _positive(name: str, value: int) -> None:
     if not isinstance(value, int) or value < 1:
         raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+
+
+def parse_observation(spec: str) -> tuple[str, ...]:
+    """``"image+pointcloud"`` -> ``("image", "pointcloud")``: the main-branch observation of paper Table 2.
+
+    Raises:
+        ValueError: an unknown modality (with a suggestion), a repeated one, or no ``image``.
+    """
+    parts = tuple(p.strip() for p in str(spec).split("+"))
+    for p in parts:
+        _choice("observation modality", p, OBSERVATION_MODALITIES)
+    if len(set(parts)) != len(parts):
+        raise ValueError(f"observation {spec!r} names a modality twice")
+    if "image" not in parts:
+        raise ValueError(
+            f"observation {spec!r} has no 'image': the current camera images are always part of the main "
+            "branch (point cloud and video are added to them, as in paper Table 2)"
+        )
+    return parts
 
 
 @dataclass(frozen=True)
@@ -67,6 +88,14 @@ class RAEAConfig:
         use_instruction: feed the current instruction token to the main branch (paper Table 2).
         use_observation: feed the current image tokens to the main branch (paper Table 2).
         use_proprio: feed the current proprio token to the main branch.
+        use_pointcloud: feed the current point cloud to the main branch as ``pointcloud_views`` tokens, one
+            per depth view of :class:`raea.encoders.PointCloudEncoder` (paper Table 2, "Image + Point Cloud").
+        pointcloud_views: point-cloud tokens (the encoder's depth views; 3 = top, front, side).
+        video_frames: past frames fed to the main branch as pooled image tokens per camera (paper Table 2,
+            "Image + Video"); 0 = off. Frame j is the one ``j * video_stride`` steps back (clipped at the
+            episode's first frame).
+        video_stride: steps between those frames; the policy must predict every ``video_stride`` steps
+            (``n_action_steps``), which is when it sees a frame.
     """
 
     d_model: int = 64
@@ -89,13 +118,17 @@ class RAEAConfig:
     use_instruction: bool = True
     use_observation: bool = True
     use_proprio: bool = True
+    use_pointcloud: bool = False
+    pointcloud_views: int = 3
+    video_frames: int = 0
+    video_stride: int = 4
 
     def __post_init__(self) -> None:
         for name in ("d_model", "n_heads", "fragment_length", "chunk", "n_cameras", "image_tokens"):
             _positive(name, getattr(self, name))
-        for name in ("obs_dim", "instr_dim", "n_readouts", "main_layers"):
+        for name in ("obs_dim", "instr_dim", "n_readouts", "main_layers", "pointcloud_views", "video_stride"):
             _positive(name, getattr(self, name))
-        for name in ("retrieved_layers", "post_layers", "k"):
+        for name in ("retrieved_layers", "post_layers", "k", "video_frames"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 0:
                 raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
@@ -121,6 +154,13 @@ class RAEAConfig:
                 "the main branch needs at least one input: use_instruction, use_observation and use_proprio "
                 "are all False"
             )
+
+    @property
+    def observation(self) -> str:
+        """The main branch's observation modalities as ``raea train --observation`` spells them."""
+        parts = ["image"] if self.use_observation else []
+        parts += ["pointcloud"] * self.use_pointcloud + ["video"] * (self.video_frames > 0)
+        return "+".join(parts) or "none"
 
     @property
     def action_dim(self) -> int:

@@ -9,6 +9,9 @@ fragments (k may be 0), L fragment length, H action-chunk length, V cameras, N i
       "instr_vec"         (B, 384)        float32   text-encoder vector of the current instruction
       "proprio"           (B, 9)          float32   normalised, padded current proprio
       "proprio_mask"      (B, 9)          bool
+      "pc_tokens"         (B, P, 1280)    float32   point-cloud depth-view vectors (only with use_pointcloud)
+      "video_vec"         (B, F, V, 1280) float32   pooled image vectors of the F past frames, newest first
+                                                    (only with video_frames = F > 0)
     retrieved policies (relevance order)
       "ret_instr_vec"     (B, k, 384)     "ret_obs_vec" (B, k, 1280)
       "ret_actions"       (B, k, L, 9)    "ret_action_mask" (B, k, 9)
@@ -26,8 +29,9 @@ Architecture:
 
 * **Main branch**: instruction token (LayerNorm + linear of the text vector), V*N image tokens (LayerNorm +
   linear of each spatial token, plus a camera embedding), a proprio token (MLP over the masked 9-dim
-  proprio and its mask), ``n_readouts`` learnable readout tokens, absolute position embeddings, and
-  ``main_layers`` pre-norm Transformer blocks.
+  proprio and its mask), optionally P point-cloud tokens (one per depth view, plus a view embedding) and
+  F*V video tokens (pooled past frames, plus a frame-age and a camera embedding), ``n_readouts``
+  learnable readout tokens, absolute position embeddings, and ``main_layers`` pre-norm Transformer blocks.
 * **Retrieved-policy processor**: per fragment ``[instr, obs, a_1..a_L, state, p_1..p_L, policy]`` (action
   and proprio tokens from MLPs over masked 9-dim vectors and their masks; ``state`` and ``policy`` are
   learnable tokens), fragments concatenated in relevance order, absolute position embeddings, a key
@@ -283,6 +287,12 @@ class RAEAGenerator(nn.Module):
         self.obs_proj = FeatureProjection(c.obs_dim, d)
         self.camera_emb = nn.Parameter(torch.zeros(c.n_cameras, 1, d))
         self.proprio_enc = MaskedVectorEncoder(d)
+        if c.use_pointcloud:
+            self.pc_proj = FeatureProjection(c.obs_dim, d)
+            self.pc_view_emb = nn.Parameter(torch.zeros(c.pointcloud_views, d))
+        if c.video_frames:
+            self.video_proj = FeatureProjection(c.obs_dim, d)
+            self.video_age_emb = nn.Parameter(torch.randn(c.video_frames, 1, d) * 0.02)
         self.readouts = nn.Parameter(torch.randn(c.n_readouts, d) * 0.02)
         self.main_pos = nn.Parameter(torch.randn(self.main_tokens(), d) * 0.02)
         self.main_blocks = nn.ModuleList(Block(d, c.n_heads, c.dropout) for _ in range(c.main_layers))
@@ -309,6 +319,8 @@ class RAEAGenerator(nn.Module):
             c.use_instruction
             + c.use_observation * c.n_cameras * c.image_tokens
             + c.use_proprio
+            + c.use_pointcloud * c.pointcloud_views
+            + c.video_frames * c.n_cameras
             + c.n_readouts
         )
 
@@ -322,6 +334,13 @@ class RAEAGenerator(nn.Module):
         if c.use_observation:
             obs = self.obs_proj(batch["obs_tokens"]) + self.camera_emb  # (B, V, N, d)
             parts.append(obs.flatten(1, 2))  # (B, V*N, d)
+        if c.use_pointcloud:
+            parts.append(self.pc_proj(batch["pc_tokens"]) + self.pc_view_emb)  # (B, P, d)
+        if c.video_frames:
+            video = (
+                self.video_proj(batch["video_vec"]) + self.video_age_emb + self.camera_emb[:, 0]
+            )  # (B, F, V, d)
+            parts.append(video.flatten(1, 2))  # (B, F*V, d)
         if c.use_proprio:
             parts.append(self.proprio_enc(batch["proprio"], batch["proprio_mask"])[:, None])  # (B, 1, d)
         parts.append(self.readouts.expand(B, -1, -1))  # (B, R, d)
@@ -402,6 +421,7 @@ def check_batch(batch: dict[str, Tensor], config: RAEAConfig, *, with_target: bo
         + (list(RETRIEVED_KEYS) if config.retrieval else [])
         + (list(TARGET_KEYS) if with_target else [])
     )
+    keys += ["pc_tokens"] * config.use_pointcloud + ["video_vec"] * (config.video_frames > 0)
     unused = {"instr_vec": not config.use_instruction, "obs_tokens": not config.use_observation}
     keys = [key for key in keys if not unused.get(key, False)]
     missing = [key for key in keys if key not in batch]
@@ -414,6 +434,8 @@ def check_batch(batch: dict[str, Tensor], config: RAEAConfig, *, with_target: bo
         "instr_vec": (B, config.instr_dim),
         "proprio": (B, MAX_DIM),
         "proprio_mask": (B, MAX_DIM),
+        "pc_tokens": (B, config.pointcloud_views, config.obs_dim),
+        "video_vec": (B, config.video_frames, V, config.obs_dim),
         "ret_instr_vec": (B, k, config.instr_dim),
         "ret_obs_vec": (B, k, config.obs_dim),
         "ret_actions": (B, k, L, MAX_DIM),

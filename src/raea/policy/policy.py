@@ -100,6 +100,11 @@ class RAEAPolicy:
         n = c.chunk if n_action_steps is None else n_action_steps
         if not 1 <= n <= c.chunk:
             raise ValueError(f"n_action_steps must be in 1..chunk={c.chunk}, got {n_action_steps}")
+        if c.video_frames and n != c.video_stride:
+            raise ValueError(
+                f"the generator sees video frames every video_stride={c.video_stride} steps, so it must "
+                f"predict that often: n_action_steps must be {c.video_stride}, got {n}"
+            )
         normalizer.get("action", embodiment.name)  # missing stats: error now, not mid-episode
         self.generator, self.normalizer, self.embodiment = generator, normalizer, embodiment
         self.cameras, self.encoder, self.retriever = list(cameras), encoder, retriever
@@ -107,6 +112,7 @@ class RAEAPolicy:
         self.n_action_steps, self.include, self.exclude = n, include, exclude
         self._instr_cache: dict[str, np.ndarray] = {}
         self._instr_encoder: Any = None
+        self._pc_encoder: Any = None
         generator.eval()  # inference by default; call policy.generator.train() to train through forward()
         self.reset()
 
@@ -119,6 +125,8 @@ class RAEAPolicy:
         self._queue: list[np.ndarray] = []
         self._last_instruction: str | None = None
         self.last_retrieved: np.ndarray | None = None
+        self._step = 0  # steps since reset
+        self._pooled: dict[int, np.ndarray] = {}  # step -> pooled (V, 1280) of the frames seen ("video")
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         """Behaviour-cloning loss of the generator on a contract batch."""
@@ -141,6 +149,7 @@ class RAEAPolicy:
             chunk = self.predict_chunk(observation, instruction, first_frame=first)
             self._queue = list(chunk[: self.n_action_steps])
             self._last_instruction = instruction
+        self._step += 1
         return self._queue.pop(0)
 
     def needs_observation(self) -> bool:
@@ -203,12 +212,43 @@ class RAEAPolicy:
             "proprio": self.normalizer.normalize("proprio", proprio, emb)[None],
             "proprio_mask": pmask[None],
         }
+        if self.config.use_pointcloud:
+            batch["pc_tokens"] = self._pointcloud_tokens(observation)[None]
+        if self.config.video_frames:
+            batch["video_vec"] = self._video(pooled)[None]
         if self.config.retrieval:
             batch.update(self._retrieve(instr, pooled.mean(axis=0), first_frame))
         tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
         pred = self.generator.predict(tensors)[0].numpy()  # (H, 9) normalised
         raw = self.normalizer.denormalize("action", np.where(amask, pred, 0.0), emb)
         return self.embodiment.unpad_action(raw).astype(np.float32)
+
+    def _pointcloud_tokens(self, observation: Mapping[str, Any]) -> np.ndarray:
+        cloud = observation.get("pointcloud")
+        if cloud is None:
+            raise ValueError(
+                "the policy was trained with point clouds (observation image+pointcloud) but the observation "
+                f"has no 'pointcloud'; it has {sorted(observation)} (build the env with pointcloud=True)"
+            )
+        if self._pc_encoder is None:
+            from raea.encoders.pointcloud import PointCloudEncoder
+
+            self._pc_encoder = PointCloudEncoder(self.encoder.encoders["image"])
+        return np.asarray(self._pc_encoder.encode_views([np.asarray(cloud, np.float32)])[0], np.float32)
+
+    def _video(self, pooled: np.ndarray) -> np.ndarray:
+        """``(F, V, 1280)``: the pooled vectors of the frames ``j * video_stride`` steps back, as in training
+        (:func:`raea.train.data.video_indices`); a step never seen takes the latest frame seen before it."""
+        from raea.train.data import video_indices
+
+        c = self.config
+        self._pooled[self._step] = pooled
+        seen = np.asarray(sorted(self._pooled))
+        past = [
+            seen[max(0, int(np.searchsorted(seen, i, side="right")) - 1)]
+            for i in video_indices(self._step, c.video_frames, c.video_stride)
+        ]
+        return np.stack([self._pooled[int(i)] for i in past])
 
     @property
     def query_mode(self) -> str:

@@ -24,16 +24,22 @@ import tyro
 
 from raea.atomic import write_json_atomic
 from raea.encoders.spoken import INSTRUCTION_MODES
-from raea.policy.configuration_raea import CROSS_ATTENTION_CHOICES, STATUS_CHOICES, RAEAConfig, _choice
+from raea.policy.configuration_raea import (
+    CROSS_ATTENTION_CHOICES,
+    DEFAULT_VIDEO_FRAMES,
+    STATUS_CHOICES,
+    RAEAConfig,
+    _choice,
+    parse_observation,
+)
 from raea.policy.modeling_raea import RAEAGenerator, param_count
 from raea.policy.policy import CONFIG_FILE, STATS_FILE, bank_identity, save_generator
 from raea.train.data import (
     QUERY_MODES,
     DemoBatchSource,
-    cache_features,
     dataset_fingerprint,
+    demo_features,
     demo_normalizer,
-    with_instruction_modality,
 )
 from raea.train.trainer import TrainConfig, Trainer, get_preset
 from raea.train.validate import validate
@@ -62,6 +68,11 @@ class TrainCmd:
         diversity: the retriever's diversity threshold (paper: 0.9); a value >= 1 turns the rule off.
         instruction: instruction modality (paper Table 2): "text" (default), "audio" (spoken by espeak-ng,
             heard by whisper, text-encoded) or "text+audio" (both vectors, summed and normalised).
+        observation: main-branch observation (paper Table 2): "image" (default), "image+pointcloud" (the
+            step's point cloud as one token per depth view; needs demos collected with --pointcloud),
+            "image+video" (pooled vectors of the past --video-frames frames, every --chunk steps back) or
+            "image+pointcloud+video".
+        video_frames: past frames of the "video" observation.
         val_demos: held-out demonstrations of the same tasks; after training, the action-chunk MSE on them
             (no query dropout) goes into train_summary.json as ``val_mse``. Choose settings on this, never
             on evaluation rollouts.
@@ -88,6 +99,8 @@ class TrainCmd:
     query: str = "both"
     diversity: float = 0.9
     instruction: str = "text"
+    observation: str = "image"
+    video_frames: int = DEFAULT_VIDEO_FRAMES
     val_demos: Path | None = None
     batch_size: int = 32
     d_model: int = 64
@@ -104,6 +117,9 @@ class TrainCmd:
         _choice("--status", self.status, STATUS_CHOICES)
         _choice("--query", self.query, QUERY_MODES)
         _choice("--instruction", self.instruction, INSTRUCTION_MODES)
+        parse_observation(self.observation)
+        if self.video_frames < 1:
+            raise ValueError(f"--video-frames must be >= 1, got {self.video_frames}")
         if not self.diversity >= -1.0:  # NaN fails too
             raise ValueError(f"--diversity must be >= -1 (>= 1 turns the rule off), got {self.diversity}")
         if self.k < 0:
@@ -144,6 +160,7 @@ def _load_encoder(bank: Any | None) -> Any:
 
 
 def _generator_config(cmd: TrainCmd, features: list, bank: Any | None, cameras: list[str]) -> RAEAConfig:
+    observation = parse_observation(cmd.observation)
     return RAEAConfig(
         d_model=cmd.d_model,
         k=cmd.k if bank is not None else 0,
@@ -153,7 +170,20 @@ def _generator_config(cmd: TrainCmd, features: list, bank: Any | None, cameras: 
         image_tokens=int(features[0].tokens.shape[2]),
         cross_attention=cmd.cross_attention,  # type: ignore[arg-type]
         status=cmd.status,  # type: ignore[arg-type]
+        use_pointcloud="pointcloud" in observation,
+        pointcloud_views=int(features[0].pointcloud.shape[1]) if "pointcloud" in observation else 3,
+        video_frames=cmd.video_frames if "video" in observation else 0,
+        video_stride=cmd.chunk,
     )
+
+
+def _pointcloud_meta(dataset: Any, observation: str) -> dict[str, Any]:
+    """What the eval harness needs to give the policy point clouds like the demos' (points per cloud)."""
+    if "pointcloud" not in parse_observation(observation):
+        return {}
+    from raea.datasets.format import POINTCLOUD
+
+    return {"pointcloud_points": int(dataset.features[POINTCLOUD]["shape"][0])}
 
 
 def _run_meta(
@@ -179,6 +209,8 @@ def _run_meta(
         "retriever": {k: v for k, v in asdict(rcfg).items() if k != "k"},
         "query": cmd.query,
         "instruction": cmd.instruction,
+        "observation": cmd.observation,
+        **_pointcloud_meta(dataset, cmd.observation),
         "n_action_steps": cmd.chunk,
         "seed": cmd.seed,
         "train": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cmd).items()},
@@ -197,8 +229,15 @@ def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
     bank = MemoryBank.open(cmd.bank) if cmd.retrieval and cmd.bank is not None else None
     encoder = encoder if encoder is not None else _load_encoder(bank)
     cache = cmd.cache_dir or default_cache_dir() / "features"
-    features = cache_features(dataset, encoder, cameras, Path(cache), progress=cmd.progress)
-    features = with_instruction_modality(features, dataset, cmd.instruction, encoder.encoders["text"])
+    features = demo_features(
+        dataset,
+        encoder,
+        cameras,
+        Path(cache),
+        instruction=cmd.instruction,
+        observation=parse_observation(cmd.observation),
+        progress=cmd.progress,
+    )
     config = _generator_config(cmd, features, bank, cameras)
     normalizer = demo_normalizer(features, bank)
     rcfg = RetrieverConfig(k=max(config.k, 1), diversity_threshold=cmd.diversity_threshold)

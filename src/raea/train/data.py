@@ -3,7 +3,8 @@
 **Synthetic task** (:class:`SyntheticCopyTask`): retrieval must matter.
 
 The correct action chunk equals the actions of the most relevant retrieved fragment (slot 0) at positions
-``0..H-1``; the main input (image tokens, instruction, proprio) is independent noise. A generator with
+``0..H-1``; the main input (image tokens, instruction, proprio, and point-cloud / video tokens when the
+config has them) is independent noise. A generator with
 retrieval can drive the loss to ~0; with ``k = 0`` the best it can do is predict the mean, loss ~1.
 
 **Real demonstrations** (:func:`cache_features`, :class:`DemoBatchSource`): the frozen encoders' features
@@ -95,6 +96,10 @@ class SyntheticCopyTask:
             "action_mask": dim_mask,
             "action_step_mask": np.ones((B, H), bool),
         }
+        if c.use_pointcloud:
+            out["pc_tokens"] = f32(B, c.pointcloud_views, c.obs_dim)
+        if c.video_frames:
+            out["video_vec"] = f32(B, c.video_frames, c.n_cameras, c.obs_dim)
         return {key: torch.from_numpy(value) for key, value in out.items()}
 
 
@@ -135,6 +140,8 @@ class EpisodeFeatures:
         pooled: ``(T, V, 1280)`` float32 pooled image vectors.
         instr: ``(P, 384)`` float32 text vectors, one per paraphrase.
         actions, proprio: ``(T, 9)`` float32 padded raw values; action_mask, proprio_mask: ``(9,)`` bool.
+        pointcloud: ``(T, P, 1280)`` float32 point-cloud depth-view vectors, or ``None`` (only attached by
+            :func:`with_observation_modality` for ``use_pointcloud`` runs).
     """
 
     episode_id: str
@@ -147,6 +154,7 @@ class EpisodeFeatures:
     action_mask: np.ndarray
     proprio: np.ndarray
     proprio_mask: np.ndarray
+    pointcloud: np.ndarray | None = None
 
     @property
     def length(self) -> int:
@@ -242,6 +250,86 @@ def with_instruction_modality(
             )
         out.append(replace(f, instr=enc.encode(texts)))
     return out
+
+
+def with_observation_modality(
+    features: list[EpisodeFeatures],
+    dataset: Any,
+    observation: tuple[str, ...],
+    image_encoder: Any,
+    cache_root: Path,
+    *,
+    progress: bool = True,
+) -> list[EpisodeFeatures]:
+    """``features`` with what observation ``observation`` needs beyond the cameras (paper Table 2).
+
+    ``"pointcloud"``: each step's cloud (the dataset's ``observation.pointcloud``) through
+    :class:`raea.encoders.PointCloudEncoder` into one vector per depth view, cached per episode under
+    ``cache_root/<fingerprint>-<encoder>`` like :func:`cache_features`. ``"video"`` needs nothing more
+    (it reads the cached pooled vectors of past frames). ``features[i]`` must come from episode ``i``.
+
+    Raises:
+        ValueError: ``"pointcloud"`` is asked for but the dataset holds no point clouds.
+    """
+    if "pointcloud" not in observation:
+        return features
+    from dataclasses import replace
+
+    from raea.datasets.format import POINTCLOUD
+    from raea.encoders import identity_digest
+    from raea.encoders.pointcloud import PointCloudEncoder
+
+    if POINTCLOUD not in getattr(dataset, "features", {}):
+        raise ValueError(
+            f"--observation {'+'.join(observation)} needs point clouds, but the dataset {str(dataset.root)!r} has "
+            "none; collect the demos with `raea collect metaworld ... --pointcloud`"
+        )
+    encoder = PointCloudEncoder(image_encoder)
+    digest = identity_digest({"pointcloud": encoder.identity})
+    folder = Path(cache_root) / f"{dataset_fingerprint(dataset)}-{digest}-pointcloud"
+    folder.mkdir(parents=True, exist_ok=True)
+    out = []
+    for i, f in enumerate(tqdm(features, desc="point clouds", disable=not progress)):
+        path = folder / f"ep-{i:05d}.npy"
+        if not path.is_file():
+            ep = dataset.load_episode(i, images=False)
+            assert ep.pointcloud is not None
+            vecs = np.concatenate(
+                [encoder.encode_views(list(ep.pointcloud[lo : lo + 32])) for lo in range(0, ep.length, 32)]
+            )
+            tmp = folder / f".ep-{i:05d}.tmp.npy"
+            np.save(tmp, vecs.astype(np.float32))
+            os.replace(tmp, path)
+        vecs = np.load(path)
+        if len(vecs) != f.length:
+            raise ValueError(f"episode {f.episode_id}: {len(vecs)} cached point clouds for {f.length} steps")
+        out.append(replace(f, pointcloud=vecs))
+    return out
+
+
+def demo_features(
+    dataset: Any,
+    encoder: Any,
+    cameras: list[str],
+    cache_root: Path,
+    *,
+    instruction: str = "text",
+    observation: tuple[str, ...] = ("image",),
+    progress: bool = True,
+) -> list[EpisodeFeatures]:
+    """Every frozen-encoder feature a run needs of ``dataset``: :func:`cache_features`, then the
+    instruction modality (:func:`with_instruction_modality`) and the observation modalities
+    (:func:`with_observation_modality`)."""
+    features = cache_features(dataset, encoder, cameras, cache_root, progress=progress)
+    features = with_instruction_modality(features, dataset, instruction, encoder.encoders["text"])
+    return with_observation_modality(
+        features, dataset, observation, encoder.encoders["image"], cache_root, progress=progress
+    )
+
+
+def video_indices(t: int, frames: int, stride: int) -> np.ndarray:
+    """Steps of the ``frames`` past frames of step ``t``, newest first: ``t - stride * j`` clipped at 0."""
+    return np.maximum(t - stride * np.arange(1, frames + 1), 0)
 
 
 def _bank_groups(bank: Any) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
@@ -411,7 +499,7 @@ class DemoBatchSource:
     def _gather(self, pick: np.ndarray, para: np.ndarray, ids: np.ndarray) -> dict[str, Tensor]:
         c, H = self.config, self.config.chunk
         cols: dict[str, list[np.ndarray]] = {
-            k: [] for k in ("obs_tokens", "instr_vec", "proprio", "action", "steps")
+            k: [] for k in ("obs_tokens", "instr_vec", "proprio", "action", "steps", "pc_tokens", "video_vec")
         }
         for s in pick:
             e, t = self.index[s]
@@ -422,6 +510,12 @@ class DemoBatchSource:
             span = np.clip(np.arange(t, t + H), 0, f.length - 1)
             cols["action"].append(self.normalizer.normalize("action", f.actions[span], f.embodiment))
             cols["steps"].append(np.arange(t, t + H) < f.length)
+            if c.use_pointcloud:
+                if f.pointcloud is None:
+                    raise ValueError(f"episode {f.episode_id} has no point-cloud features (use_pointcloud)")
+                cols["pc_tokens"].append(f.pointcloud[t])
+            if c.video_frames:
+                cols["video_vec"].append(f.pooled[video_indices(int(t), c.video_frames, c.video_stride)])
         fs = [self.features[e] for e in self.index[pick, 0]]
         out = {
             "obs_tokens": np.stack(cols["obs_tokens"]),
@@ -432,6 +526,9 @@ class DemoBatchSource:
             "action_mask": np.stack([f.action_mask for f in fs]),
             "action_step_mask": np.stack(cols["steps"]),
         }
+        for key in ("pc_tokens", "video_vec"):
+            if cols[key]:
+                out[key] = np.stack(cols[key]).astype(np.float32)
         if c.retrieval:
             assert self.retriever is not None
             out.update(

@@ -17,7 +17,8 @@ from typing import Any
 
 import tyro
 
-from raea.train.data import DemoBatchSource, cache_features, validation_mse, with_instruction_modality
+from raea.policy.configuration_raea import parse_observation
+from raea.train.data import DemoBatchSource, demo_features, validation_mse
 
 
 def check_held_out(train: Any, val: Any) -> None:
@@ -67,8 +68,15 @@ def validate(
     val_ds = LeRobotDataset(val_demos)
     if train_demos is not None:
         check_held_out(train_demos, val_ds)
-    features = cache_features(val_ds, encoder, cameras, Path(cache), progress=progress)
-    features = with_instruction_modality(features, val_ds, instruction, encoder.encoders["text"])
+    features = demo_features(
+        val_ds,
+        encoder,
+        cameras,
+        Path(cache),
+        instruction=instruction,
+        observation=parse_observation(generator.config.observation),
+        progress=progress,
+    )
     source = DemoBatchSource(
         features, generator.config, normalizer, retriever, seed=seed, query=query, training=False
     )
