@@ -16,7 +16,10 @@ demos' stats), to compare with trained policies. Also: which bank tasks are retr
 runs trained before that metric existed are re-validated with ``raea validate``). Variants:
 ``--diversity``, ``--query``, ``--cross-attention literal``, ``--instruction text+audio``, and a
 "same-task bank" (the bank is the task's own larger demo set; own episode excluded in training), which
-tells whether the fusion can use relevant fragments when they exist.
+tells whether the fusion can use relevant fragments when they exist; ``--fusion-gate`` (the fusion starts
+closed, as plain BC); and the observation modalities ``--observation image+pointcloud|image+video``
+(the point-cloud variant reads ``demos/<task>-<n>-pointcloud`` and ``<val>/<task>-pointcloud``: the same
+episodes collected again with ``--pointcloud``).
 
     .venv/bin/python benchmarks/bench_retrieval_help.py content --work out/reproduce-metaworld-paper \\
         --val out/val --out benchmarks/results/retrieval_help_content.json
@@ -172,7 +175,13 @@ VARIANTS: dict[str, list[str]] = {
     "raea-same-task-bank": ["--bank", "{same}", "--diversity", "1"],
     "raea-literal": ["--bank", "{bank}", "--cross-attention", "literal"],
     "raea-text-audio": ["--bank", "{bank}", "--instruction", "text+audio"],
+    "raea-fusion-gate": ["--bank", "{bank}", "--fusion-gate"],
+    "raea-obs-pointcloud": ["--bank", "{bank}", "--observation", "image+pointcloud"],
+    "raea-obs-video": ["--bank", "{bank}", "--observation", "image+video"],
 }
+DEMOS_SUFFIX = {"raea-obs-pointcloud": "-pointcloud"}
+"""Variants whose demos (``demos/<task>-<n><suffix>``) and held-out demos (``<val>/<task><suffix>``) are
+other datasets: the same episodes collected again with ``--pointcloud``."""
 
 
 def variants(args: argparse.Namespace) -> dict:
@@ -193,14 +202,16 @@ def variants(args: argparse.Namespace) -> dict:
         for name in names:
             run = out_root / name / f"{task}-{args.demos}-seed{args.seed}"
             summary = run / "train_summary.json"
+            suffix = DEMOS_SUFFIX.get(name, "")
+            val = Path(args.val) / f"{task}{suffix}"
             if not summary.exists():
                 cmd = ["train", *(a.format(bank=work / "bank", same=same) for a in VARIANTS[name])]
-                cmd += ["--demos", str(work / "demos" / f"{task}-{args.demos}"), "--out", str(run)]
+                cmd += ["--demos", str(work / "demos" / f"{task}-{args.demos}{suffix}"), "--out", str(run)]
                 cmd += ["--seed", str(args.seed), "--steps", str(args.steps), "--threads", str(args.threads)]
-                cmd += ["--val-demos", str(Path(args.val) / task), "--no-progress"]
+                cmd += ["--val-demos", str(val), "--no-progress"]
                 assert main(cmd) == 0, f"training {name} on {task} failed"
             s = json.loads(summary.read_text())
-            m = s if "val_mse_raw" in s else validate_run(run, Path(args.val) / task, progress=False)
+            m = s if "val_mse_raw" in s else validate_run(run, val, progress=False)
             rows.append(
                 {
                     "task": task,

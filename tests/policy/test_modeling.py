@@ -116,3 +116,23 @@ def test_bad_batch_names_the_key() -> None:
     del batch["action"]
     with pytest.raises(ValueError, match="missing.*'action'"):
         RAEAGenerator(cfg)(batch)
+
+
+@pytest.mark.parametrize("reading", ["standard", "literal"])
+def test_fusion_gate_starts_as_plain_bc_and_opens(reading: str, tmp_path) -> None:
+    """Closed at initialisation, retrieval cannot change the output; on the copy task the gate opens."""
+    from raea.train.trainer import TrainConfig, Trainer
+
+    cfg = tiny_config(cross_attention=reading, fusion_gate=True, d_model=32, chunk=1, fragment_length=2)
+    torch.manual_seed(0)
+    model = RAEAGenerator(cfg).eval()
+    batch = _batch(cfg)
+    shuffled = dict(batch, ret_actions=batch["ret_actions"].flip(0), ret_obs_vec=batch["ret_obs_vec"] + 1)
+    assert torch.equal(model.predict(batch), model.predict(shuffled))
+    task = SyntheticCopyTask(cfg, action_dims=2)
+    tc = TrainConfig(steps=150, batch_size=32, lr=3e-3, progress=False, checkpoint_every=10**6, threads=1)
+    Trainer(model.train(), task, tc, tmp_path, tensorboard=False).train()
+    model.eval()
+    assert float(torch.tanh(model.fusion.gate.detach()).abs().max()) > 0.1, model.fusion.gate
+    with torch.no_grad():
+        assert float(model(task.batch(10**6, 64))[0]) < 0.2

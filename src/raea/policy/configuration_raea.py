@@ -81,6 +81,10 @@ class RAEAConfig:
         cross_attention: ``"standard"`` = Q from the main branch, K/V from the retrieved tokens;
             ``"literal"`` = Q from the retrieved tokens, K/V from the main input, as Eq. 1-2 are written
             (the result flows back into the main branch through a second attention, see the modeling module).
+        fusion_gate: scale the fusion's attention and MLP outputs by ``tanh(g)`` with learnable ``g``
+            initialised to 0 (Flamingo's gated cross-attention), so training starts from the retrieval-off
+            network and opens the gate only as far as retrieval lowers the loss. Not in the paper; off by
+            default.
         sc_rates: r_i, the token down-sampling rate of SC(., r_i) for each head (len == n_heads).
         dropout: dropout in every Transformer layer.
         status: which status information of the retrieved fragments is used (paper Table 3):
@@ -112,6 +116,7 @@ class RAEAConfig:
     instr_dim: int = 384
     n_readouts: int = 4
     cross_attention: CrossAttention = "standard"
+    fusion_gate: bool = False
     sc_rates: tuple[int, ...] = (1, 2, 4, 8)
     dropout: float = 0.1
     status: Status = "all"

@@ -46,6 +46,8 @@ Architecture:
   ``"literal"``: Q from the retrieved tokens, K/V from the main input (Eq. 1-2 as written); the attended
   retrieved tokens then flow back into the main branch through a plain multi-head cross-attention in
   which every main token (readouts included) attends to them.
+  With ``fusion_gate`` (not in the paper), the attention and MLP outputs that enter the main branch are
+  scaled by ``tanh(g)``, ``g`` learnable and 0 at initialisation: the network starts as retrieval-off BC.
 * **Action head**: an MLP over the concatenated readout tokens (after ``post_layers`` more blocks)
   predicting H x 9 normalised actions. Loss: MSE over valid dims and valid steps only.
 """
@@ -250,6 +252,8 @@ class Fusion(nn.Module):
         self.ln_q, self.ln_kv, self.ln_mlp = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
         self.attn = ShuntedCrossAttention(d, h, config.sc_rates, p)
         self.mlp = MLP(d, 4 * d, d, p)
+        # tanh-gates on what enters the main branch (config.fusion_gate); None = the paper's ungated sum
+        self.gate = nn.Parameter(torch.zeros(2)) if config.fusion_gate else None
         if self.reading == "literal":  # the way back: main tokens attend to the attended retrieved tokens
             self.ln_back_q, self.ln_back_kv, self.ln_back_mlp = (
                 nn.LayerNorm(d),
@@ -261,14 +265,15 @@ class Fusion(nn.Module):
 
     def forward(self, x: Tensor, r: Tensor, r_mask: Tensor) -> Tensor:
         # x (B, Tm, d) main tokens; r (B, Tr, d) retrieved tokens; r_mask (B, Tr) valid
+        g = (torch.ones(2) if self.gate is None else torch.tanh(self.gate)).to(x.dtype)
         if self.reading == "standard":
-            x = x + self.attn(self.ln_q(x), self.ln_kv(r), r_mask)
-            return x + self.mlp(self.ln_mlp(x))
+            x = x + g[0] * self.attn(self.ln_q(x), self.ln_kv(r), r_mask)
+            return x + g[1] * self.mlp(self.ln_mlp(x))
         main_mask = torch.ones(x.shape[:2], dtype=torch.bool, device=x.device)
         h = r + self.attn(self.ln_q(r), self.ln_kv(x), main_mask)  # Eq. 1-2: Q from retrieved, K/V from main
         h = h + self.mlp(self.ln_mlp(h))
-        x = x + self.back(self.ln_back_q(x), self.ln_back_kv(h), r_mask)
-        return x + self.back_mlp(self.ln_back_mlp(x))
+        x = x + g[0] * self.back(self.ln_back_q(x), self.ln_back_kv(h), r_mask)
+        return x + g[1] * self.back_mlp(self.ln_back_mlp(x))
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -62,6 +62,8 @@ class TrainCmd:
         seed: training seed.
         chunk: H, actions predicted per step (1 = the paper's single action).
         cross_attention: "standard" (Q from the main branch) or "literal" (Q from retrieved tokens, Eq. 1-2).
+        fusion_gate: tanh-gate the fusion's outputs, starting closed (the network starts as plain BC and
+            opens the gate as far as retrieval helps; Flamingo-style, not in the paper).
         status: retrieved status information: "all", "no_proprio" or "no_action_proprio".
         query: retrieval query: "both" (instruction + observation at the first frame, then observation;
             the paper's), "text" (the instruction at every step) or "image" (the observation at every step).
@@ -95,6 +97,7 @@ class TrainCmd:
     seed: int = 0
     chunk: int = 4
     cross_attention: str = "standard"
+    fusion_gate: bool = False
     status: str = "all"
     query: str = "both"
     diversity: float = 0.9
@@ -169,6 +172,7 @@ def _generator_config(cmd: TrainCmd, features: list, bank: Any | None, cameras: 
         n_cameras=len(cameras),
         image_tokens=int(features[0].tokens.shape[2]),
         cross_attention=cmd.cross_attention,  # type: ignore[arg-type]
+        fusion_gate=cmd.fusion_gate,
         status=cmd.status,  # type: ignore[arg-type]
         use_pointcloud="pointcloud" in observation,
         pointcloud_views=int(features[0].pointcloud.shape[1]) if "pointcloud" in observation else 3,
