@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 import torch
-from train_synth import CAMS, EMB, build_toy_bank, fake_encoder, make_episode
+from train_synth import CAMS, EMB, build_toy_bank, fake_encoder, make_episode, train_cmd
 
 from raea.datasets.lerobot import LeRobotDataset
 from raea.policy.configuration_raea import RAEAConfig, parse_observation
@@ -180,20 +180,7 @@ def test_point_cloud_features_are_cached_per_view(world) -> None:
 
 def _cmd(world, name: str, **kw) -> TrainCmd:
     root, _, demos, bank = world
-    base: dict = dict(
-        demos=demos,
-        out=root / name,
-        bank=bank,
-        k=2,
-        steps=2,
-        batch_size=2,
-        chunk=2,
-        d_model=32,
-        cache_dir=root / "cache",
-        progress=False,
-    )
-    base.update(kw)
-    return TrainCmd(**base)
+    return train_cmd(root, demos, bank, name, **{"steps": 2, **kw})
 
 
 def _observation(ep, t: int, cloud: bool = True) -> dict:

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from train_synth import CAMS, build_toy_bank, fake_encoder, make_episode, write_demos
+from train_synth import CAMS, build_toy_bank, fake_encoder, make_episode, train_cmd, write_demos
 
 from raea.bank import Filter, MemoryBank, Retriever, RetrieverConfig
 from raea.datasets.lerobot import LeRobotDataset
@@ -38,20 +38,7 @@ def _observation(t: int) -> dict:
 
 def _cmd(world, name: str, **kw) -> TrainCmd:
     root, _, demos, bank = world
-    base: dict = dict(
-        demos=demos,
-        out=root / name,
-        bank=bank,
-        k=2,
-        steps=1,
-        batch_size=2,
-        chunk=2,
-        d_model=32,
-        cache_dir=root / "cache",
-        progress=False,
-    )
-    base.update(kw)
-    return TrainCmd(**base)
+    return train_cmd(root, demos, bank, name, **kw)
 
 
 def _train_spying(world, monkeypatch, name: str, **kw) -> tuple[TrainCmd, list[dict]]:

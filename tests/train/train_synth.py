@@ -124,3 +124,23 @@ def build_toy_bank(root: Path, encoder: MultiModalEncoder, extra: Sequence[Episo
         progress=False,
     )
     return root
+
+
+def train_cmd(root: Path, demos: Path, bank: Path | None, name: str, **overrides: object):
+    """A tiny ``raea train`` command (k 2, 1 step, batch 2, chunk 2, d_model 32) writing to ``root/name``."""
+    from raea.train.commands import TrainCmd
+
+    base: dict = dict(
+        demos=demos,
+        out=root / name,
+        bank=bank,
+        k=2,
+        steps=1,
+        batch_size=2,
+        chunk=2,
+        d_model=32,
+        cache_dir=root / "cache",
+        progress=False,
+    )
+    base.update(overrides)
+    return TrainCmd(**base)
