@@ -20,7 +20,7 @@ def smoke(tmp_path_factory):
     root = tmp_path_factory.mktemp("repro")
     work, report = root / "work", root / "report"
     args = ["reproduce", "metaworld", "--preset", "smoke", "--work", str(work), "--report", str(report)]
-    args += ["--workers", "1"]
+    args += ["--workers", "1", "--train-workers", "2"]  # two training processes: the pool path, for real
     assert main(args) == 0
     return work, report, args
 

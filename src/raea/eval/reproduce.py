@@ -200,7 +200,10 @@ class ReproduceConfig:
         methods: override the methods (comma-separated; see ``METHODS``).
         workers: processes for collection and rollouts.
         skip_ablations: do not train the ablation methods.
-        train_threads: torch threads of every ``raea train`` (default: the trainer's; 1 when sharing the cores).
+        train_threads: torch threads of every ``raea train`` (default: the trainer's, or 1 with
+            ``train_workers`` > 1; 1 when sharing the cores).
+        train_workers: training runs at a time, each in its own process (2 workers x 1 thread fill a 2-core
+            machine: one run at 1 thread leaves a core idle, one run at 2 threads gains little).
     """
 
     suite: Literal["metaworld"] = "metaworld"
@@ -215,12 +218,15 @@ class ReproduceConfig:
     workers: int = 2
     skip_ablations: bool = False
     train_threads: int | None = None
+    train_workers: int = 1
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
             close = difflib.get_close_matches(self.preset, list(PRESETS), n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
             raise ValueError(f"unknown --preset {self.preset!r} (known: {', '.join(PRESETS)}){hint}")
+        if self.train_workers < 1:
+            raise ValueError(f"--train-workers must be >= 1, got {self.train_workers}")
         for m in _split(self.methods):
             if m not in METHODS:
                 close = difflib.get_close_matches(m, list(METHODS), n=1)
@@ -369,6 +375,23 @@ def train_job(p: Preset, work: Path, job: Job, threads: int | None) -> None:
     (job.run / DONE_MARKER).write_text(time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
 
 
+def train_group(p: Preset, work: Path, jobs: Sequence[Job], threads: int | None, workers: int = 1) -> None:
+    """Trains the group's runs that are not done; ``workers`` > 1 trains that many at once (spawned
+    processes, ``threads`` defaulting to 1 each). A failed run stops the reproduction after the others end."""
+    pending = [j for j in jobs if not (j.run / DONE_MARKER).exists()]
+    if workers <= 1 or len(pending) <= 1:
+        for job in pending:
+            train_job(p, work, job, threads)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(train_job, p, work, job, 1 if threads is None else threads) for job in pending]
+        for future in futures:
+            future.result()
+
+
 def _label(run: Path, method: str, demos: int, seed: int) -> None:
     """Records the method label, demo count and seed in the run's config.json (used as the eval cell key)."""
     from raea.eval.policies import write_run_config
@@ -410,8 +433,7 @@ def run(cfg: ReproduceConfig) -> int:
     report = cfg.report_dir / "report.md"
     for i, (label, jobs) in enumerate(groups):
         print(f"\n[reproduce] group {i + 1}/{len(groups)}: {label} ({len(jobs)} runs)", file=sys.stderr)
-        for job in jobs:
-            train_job(p, work, job, cfg.train_threads)
+        train_group(p, work, jobs, cfg.train_threads, cfg.train_workers)
         cells += eval_group(p, work, jobs, cfg.workers)
         progress = {
             "groups_done": [g for g, _ in groups[: i + 1]],
