@@ -178,8 +178,10 @@ VARIANTS: dict[str, list[str]] = {
     "raea-fusion-gate": ["--bank", "{bank}", "--fusion-gate"],
     "raea-obs-pointcloud": ["--bank", "{bank}", "--observation", "image+pointcloud"],
     "raea-obs-video": ["--bank", "{bank}", "--observation", "image+video"],
+    "bc-obs-pointcloud": ["--k", "0", "--observation", "image+pointcloud"],
+    "bc-obs-video": ["--k", "0", "--observation", "image+video"],
 }
-DEMOS_SUFFIX = {"raea-obs-pointcloud": "-pointcloud"}
+DEMOS_SUFFIX = {"raea-obs-pointcloud": "-pointcloud", "bc-obs-pointcloud": "-pointcloud"}
 """Variants whose demos (``demos/<task>-<n><suffix>``) and held-out demos (``<val>/<task><suffix>``) are
 other datasets: the same episodes collected again with ``--pointcloud``."""
 
