@@ -67,7 +67,7 @@ def test_partial_report_says_what_is_left(tmp_path):
 def test_modality_ablation_table_appears(tmp_path):
     cells = [_cell("raea", "hammer-v3", 0, 8), _cell("raea-query-text", "hammer-v3", 0, 3)]
     text = _report(tmp_path, cells)
-    assert "query, instruction and observation modalities (paper Table 2" in text
+    assert "query and instruction modalities (paper Table 2" in text
     assert "| raea-query-text |" in text
     assert f"- `raea-query-text`: {METHOD_NOTES['raea-query-text']}" in text  # the legend
     assert "raea-obs-video`" not in text  # only the methods present

@@ -205,8 +205,10 @@ def write_report(
                 table = _table(rows, methods, tasks, min(demos_list))
                 title = {
                     "status": "status information (paper Table 3)",
-                    "modality": "query, instruction and observation modalities (paper Table 2, the modalities "
-                    "Meta-World gives)",
+                    "modality": "query and instruction modalities (paper Table 2, the modalities Meta-World "
+                    "gives)",
+                    "observation": "observation modalities, with and without retrieval (paper Table 2's "
+                    "observation rows)",
                 }
                 md += [f"## Ablation: {title.get(name, name)}, {min(demos_list)} demos", "", table, ""]
                 legend = [

@@ -43,6 +43,9 @@ METHODS: dict[str, tuple[str, ...]] = {
     # ... and what the main branch observes besides the camera images (point clouds from the cameras' depth)
     "raea-obs-pointcloud": ("train", "--bank", "{bank}", "--observation", "image+pointcloud"),
     "raea-obs-video": ("train", "--bank", "{bank}", "--observation", "image+video"),
+    # ... and the same observations without retrieval: does retrieval help once the policy sees more?
+    "bc-obs-pointcloud": ("train", "--k", "0", "--observation", "image+pointcloud"),
+    "bc-obs-video": ("train", "--k", "0", "--observation", "image+video"),
 }
 """How each method is trained; ``{bank}`` is replaced by the bank folder."""
 
@@ -55,6 +58,9 @@ METHOD_NOTES: dict[str, str] = {
     "raea-instr-audio": "instruction: audio only",
     "raea-obs-pointcloud": "observation: image + point cloud (fused from the cameras' depth; 3 depth-view tokens)",
     "raea-obs-video": "observation: image + video (pooled vectors of the 4 frames 4, 8, 12, 16 steps back)",
+    "bc": "retrieval off; observation: image",
+    "bc-obs-pointcloud": "retrieval off; observation: image + point cloud",
+    "bc-obs-video": "retrieval off; observation: image + video",
     "raea-no-proprio": "retrieved fragments without proprioception",
     "raea-no-action-proprio": "retrieved fragments without actions and proprioception",
 }
@@ -69,9 +75,8 @@ ABLATIONS = {
         "raea-query-image",
         "raea-instr-text-audio",
         "raea-instr-audio",
-        "raea-obs-pointcloud",
-        "raea-obs-video",
     ),
+    "observation": ("raea", "bc", "raea-obs-pointcloud", "bc-obs-pointcloud", "raea-obs-video", "bc-obs-video"),
 }
 
 
@@ -172,6 +177,8 @@ PRESETS: dict[str, Preset] = {
             "raea-instr-text-audio",
             "raea-obs-pointcloud",
             "raea-obs-video",
+            "bc-obs-pointcloud",
+            "bc-obs-video",
         ),
         ablation_seeds=3,
     ),
