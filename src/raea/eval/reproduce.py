@@ -76,7 +76,14 @@ ABLATIONS = {
         "raea-instr-text-audio",
         "raea-instr-audio",
     ),
-    "observation": ("raea", "bc", "raea-obs-pointcloud", "bc-obs-pointcloud", "raea-obs-video", "bc-obs-video"),
+    "observation": (
+        "raea",
+        "bc",
+        "raea-obs-pointcloud",
+        "bc-obs-pointcloud",
+        "raea-obs-video",
+        "bc-obs-video",
+    ),
 }
 
 
