@@ -64,6 +64,16 @@ def test_partial_report_says_what_is_left(tmp_path):
     assert "partial" not in _report(tmp_path, cells, {"groups_done": ["a"], "groups_left": []})
 
 
+def test_observation_ablation_table_shows_each_modality_with_and_without_retrieval(tmp_path):
+    cells = [
+        _cell(m, "hammer-v3", 0, n)
+        for m, n in (("raea", 8), ("bc", 7), ("raea-obs-video", 6), ("bc-obs-video", 9))
+    ]
+    text = _report(tmp_path, cells)
+    section = text.split("## Ablation: observation modalities, with and without retrieval")[1]
+    assert all(f"| {m} |" in section for m in ("raea", "bc", "raea-obs-video", "bc-obs-video"))
+
+
 def test_modality_ablation_table_appears(tmp_path):
     cells = [_cell("raea", "hammer-v3", 0, 8), _cell("raea-query-text", "hammer-v3", 0, 3)]
     text = _report(tmp_path, cells)
@@ -71,3 +81,4 @@ def test_modality_ablation_table_appears(tmp_path):
     assert "| raea-query-text |" in text
     assert f"- `raea-query-text`: {METHOD_NOTES['raea-query-text']}" in text  # the legend
     assert "raea-obs-video`" not in text  # only the methods present
+    assert "## Ablation: observation" not in text  # raea and bc alone make no observation ablation

@@ -123,4 +123,6 @@ def test_point_cloud_and_video_observations_end_to_end(smoke):
     rows = json.loads((report / "summary.json").read_text())
     assert {r["method"] for r in rows} == {"raea-obs-pointcloud", "raea-obs-video"}
     assert all(r["rollouts"] == 2 for r in rows)
-    assert "observation modalities, with and without retrieval" in (report / "report.md").read_text()
+    assert (
+        "| raea-obs-pointcloud |" in (report / "report.md").read_text()
+    )  # main table (they are its methods)

@@ -201,7 +201,7 @@ def write_report(
     if demos_list:
         for name, methods in ablations.items():
             present = {r.method for r in rows if r.demos == min(demos_list)} & set(methods)
-            if len(present) > 1:
+            if present - set(main_methods):  # an ablation table needs an ablation method, not just main ones
                 table = _table(rows, methods, tasks, min(demos_list))
                 title = {
                     "status": "status information (paper Table 3)",
