@@ -126,3 +126,39 @@ def test_point_cloud_and_video_observations_end_to_end(smoke):
     assert (
         "| raea-obs-pointcloud |" in (report / "report.md").read_text()
     )  # main table (they are its methods)
+
+
+def test_training_workers_start_with_one_blas_thread(tmp_path, monkeypatch):
+    """Spawned training workers inherit OMP/OpenBLAS = 1 thread (threaded BLAS spins when oversubscribed)."""
+    import concurrent.futures
+    import os
+
+    from raea.eval import reproduce
+
+    seen: list[dict] = []
+
+    class InlinePool:
+        def __init__(self, max_workers, mp_context):
+            seen.append({k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS")})
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def submit(self, fn, *args):
+            future = concurrent.futures.Future()
+            future.set_result(fn(*args))
+            return future
+
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", InlinePool)
+    monkeypatch.setenv("OMP_NUM_THREADS", "2")
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    trained: list[str] = []
+    monkeypatch.setattr(reproduce, "train_job", lambda p, work, job, threads: trained.append(job.task))
+    jobs = [reproduce.Job("bc", t, 2, 0, tmp_path / t) for t in ("a", "b")]
+    reproduce.train_group(PRESETS["smoke"], tmp_path, jobs, threads=None, workers=2)
+    assert trained == ["a", "b"]
+    assert seen == [{"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}]
+    assert os.environ["OMP_NUM_THREADS"] == "2" and "OPENBLAS_NUM_THREADS" not in os.environ  # restored

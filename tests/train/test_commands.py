@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from train_synth import CAMS, EMB, build_toy_bank, fake_encoder, make_episode, write_demos
+from train_synth import CAMS, EMB, build_toy_bank, fake_encoder, make_episode, train_cmd, write_demos
 
 from raea.bank import MemoryBank, Retriever, RetrieverConfig
 from raea.datasets.lerobot import LeRobotDataset
@@ -134,19 +134,8 @@ def test_bad_arguments_are_named(tmp_path) -> None:
 
 def test_policy_queries_instruction_first_then_observation_and_queues_chunks(world) -> None:
     root, enc, demos, bank = world
-    out = root / "run-query"
-    cmd = TrainCmd(
-        demos=demos,
-        out=out,
-        bank=bank,
-        k=2,
-        steps=1,
-        batch_size=2,
-        chunk=3,
-        d_model=32,
-        cache_dir=root / "cache",
-        progress=False,
-    )
+    cmd = train_cmd(root, demos, bank, "run-query", chunk=3)
+    out = cmd.out
     run_training(cmd, encoder=enc)
     policy = RAEAPolicy.from_pretrained(out, encoder=enc, n_action_steps=2)
     seen = []

@@ -398,12 +398,28 @@ def train_group(p: Preset, work: Path, jobs: Sequence[Job], threads: int | None,
             train_job(p, work, job, threads)
         return
     import multiprocessing as mp
+    import os
     from concurrent.futures import ProcessPoolExecutor
 
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(train_job, p, work, job, 1 if threads is None else threads) for job in pending]
-        for future in futures:
-            future.result()
+    # One BLAS / OpenMP thread per worker, set before the spawned interpreters import numpy: threaded
+    # OpenBLAS busy-waits for its helper threads, and with more runnable threads than cores (worse under a
+    # real-time scheduling policy) the first matrix product of a worker was seen spinning for 12 minutes.
+    single = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+    saved = {k: os.environ.get(k) for k in single}
+    os.environ.update(single)
+    try:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = [
+                pool.submit(train_job, p, work, job, 1 if threads is None else threads) for job in pending
+            ]
+            for future in futures:
+                future.result()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _label(run: Path, method: str, demos: int, seed: int) -> None:
