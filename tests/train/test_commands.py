@@ -38,19 +38,16 @@ def _observation(t: int = 0) -> dict:
 @pytest.mark.parametrize("with_bank", [True, False])
 def test_train_leaves_a_loadable_run(world, with_bank: bool) -> None:
     root, enc, demos, bank = world
-    out = root / f"run-{with_bank}"
-    cmd = TrainCmd(
-        demos=demos,
-        out=out,
-        bank=bank if with_bank else None,
+    cmd = train_cmd(
+        root,
+        demos,
+        bank if with_bank else None,
+        f"run-{with_bank}",
         k=2 if with_bank else 0,
         steps=3,
         batch_size=4,
-        chunk=2,
-        d_model=32,
-        cache_dir=root / "cache",
-        progress=False,
     )
+    out = cmd.out
     summary = run_training(cmd, encoder=enc)
     assert summary["step"] == 3 and summary["samples"] == 30
     for name in ("model.safetensors", "config.json", "stats.json", "train_summary.json"):
