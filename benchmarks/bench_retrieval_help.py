@@ -239,10 +239,117 @@ def variants(args: argparse.Namespace) -> dict:
     return {"demos": args.demos, "seed": args.seed, "steps": args.steps, "rows": rows, "summary": table}
 
 
+def paper_runs(args: argparse.Namespace) -> dict:
+    """Held-out action error of the reproduce run's own RAEA and BC runs, next to their rollout success.
+
+    Tells whether ``val_mse_raw`` (what the variants are compared on) ranks policies as the rollouts do.
+    Only runs whose evaluation cell is finished are read; each validation is cached next to the results
+    (``--runs``), so a rerun only validates the new ones.
+    """
+    from scipy.stats import spearmanr
+
+    from raea.eval.cells import load_cells
+    from raea.train.validate import validate_run
+
+    work, cache = Path(args.work), Path(args.runs) / "paper-val"
+    methods = args.methods.split(",")
+    cells = {
+        (c.key.method, c.key.task, c.key.demos, c.key.train_seed): c
+        for c in load_cells(work / "eval")
+        if c.key.method in methods
+    }
+    rows = []
+    for (method, task, demos, seed), cell in sorted(cells.items(), key=lambda kv: tuple(map(str, kv[0]))):
+        if task not in args.tasks.split(","):
+            continue
+        run = Path(cell.policy)
+        saved = cache / method / f"{run.name}.json"
+        if saved.exists():
+            m = json.loads(saved.read_text())
+        else:
+            m = validate_run(run, Path(args.val) / task, progress=False)
+            saved.parent.mkdir(parents=True, exist_ok=True)
+            saved.write_text(json.dumps(m))
+        row = {"method": method, "task": task, "demos": demos, "seed": seed, "val_mse_raw": m["val_mse_raw"]}
+        row |= {"successes": cell.successes, "n": cell.n}
+        rows.append(row)
+        print(
+            f"{task} {demos} demos seed {seed} {method}: val_mse_raw {m['val_mse_raw']:.5f}, "
+            f"{cell.successes}/{cell.n}",
+            flush=True,
+        )
+    # pairs: the same (task, demos, seed) under two methods; does the lower error go with more successes?
+    by_cell: dict[tuple, dict[str, dict]] = {}
+    for r in rows:
+        by_cell.setdefault((r["task"], r["demos"], r["seed"]), {})[r["method"]] = r
+    a, b = methods[:2]
+    pairs = [(v[a], v[b]) for v in by_cell.values() if a in v and b in v]
+    agree = sum(
+        (x["val_mse_raw"] < y["val_mse_raw"]) == (x["successes"] > y["successes"])
+        for x, y in pairs
+        if x["successes"] != y["successes"]
+    )
+    decided = sum(x["successes"] != y["successes"] for x, y in pairs)
+    rho_all = spearmanr([r["val_mse_raw"] for r in rows], [r["successes"] for r in rows])
+    per_task = {}
+    for task in sorted({r["task"] for r in rows}):
+        mine = [r for r in rows if r["task"] == task]
+        if len(mine) >= 3:
+            rho = spearmanr([r["val_mse_raw"] for r in mine], [r["successes"] for r in mine])
+            per_task[task] = float(rho.statistic)
+    summary = {
+        "runs": len(rows),
+        "spearman_val_mse_vs_successes_all": float(rho_all.statistic),
+        "spearman_within_task": per_task,
+        f"pairs_{a}_vs_{b}": len(pairs),
+        "pairs_with_different_successes": decided,
+        "pairs_where_lower_val_mse_has_more_successes": agree,
+    }
+    print(json.dumps(summary, indent=1))
+    return {"rows": rows, "summary": summary}
+
+
+def val_rollouts(args: argparse.Namespace) -> dict:
+    """Closed-loop check of trained variants on validation starts (never evaluation seeds).
+
+    Each arm is ``label=FOLDER`` with runs ``FOLDER/<task>-<demos>-seed<seed>`` (as ``variants`` writes
+    them); every run is rolled out from the same ``--rollouts`` starts of each task
+    (:func:`raea.eval.validation_seeds`: the held-out demos' starts, then unused ones of their base).
+    Results are cached per run (``val_rollouts.json``), so a rerun only does new arms.
+    """
+    from raea.eval import rollout_from_seeds, validation_seeds
+    from raea.eval.stats import wilson_interval
+
+    arms = dict(a.split("=", 1) for a in args.arms.split(","))
+    table: dict[str, dict] = {}
+    for label, folder in arms.items():
+        per_task = {}
+        for task in args.tasks.split(","):
+            run = Path(folder) / f"{task}-{args.demos}-seed{args.seed}"
+            seeds = validation_seeds(task, args.rollouts)
+            saved = run / "val_rollouts.json"
+            cached = json.loads(saved.read_text()) if saved.exists() else {}
+            if cached.get("env_seeds") != seeds:
+                recs = rollout_from_seeds(run, task, seeds, workers=args.workers)
+                cached = {
+                    "env_seeds": seeds,
+                    "success": [r.success for r in recs],
+                    "steps": [r.steps for r in recs],
+                }
+                saved.write_text(json.dumps(cached))
+            per_task[task] = sum(cached["success"])
+            print(f"{label} {task}: {per_task[task]}/{len(seeds)}", flush=True)
+        total, n = sum(per_task.values()), args.rollouts * len(per_task)
+        lo, hi = wilson_interval(total, n)
+        table[label] = {"per_task": per_task, "successes": total, "n": n, "wilson95": [lo, hi]}
+        print(f"{label}: {total}/{n} = {100 * total / n:.1f}% [{100 * lo:.0f}-{100 * hi:.0f}]", flush=True)
+    return {"demos": args.demos, "seed": args.seed, "rollouts_per_task": args.rollouts, "arms": table}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("content", "variants"):
+    for name in ("content", "variants", "paper-runs"):
         p = sub.add_parser(name)
         p.add_argument("--work", required=True, help="a reproduce work folder (demos/ and bank/)")
         p.add_argument("--val", required=True, help="folder with one held-out LeRobot dataset per task")
@@ -259,10 +366,27 @@ def main() -> None:
     v.add_argument("--seed", type=int, default=0)
     v.add_argument("--threads", type=int, default=1)
     v.add_argument("--same-task-demos", type=int, default=25)
+    pr = sub.choices["paper-runs"]
+    pr.add_argument("--methods", default="raea,bc", help="RAEA-network methods of the run (validated)")
+    pr.add_argument("--runs", default="out/retrieval-help", help="where the validations are cached")
+    vr = sub.add_parser("val-rollouts")
+    vr.add_argument("--arms", required=True, help="label=FOLDER,... (FOLDER/<task>-<demos>-seed<seed> runs)")
+    vr.add_argument("--tasks", default=TASKS)
+    vr.add_argument("--demos", type=int, default=10)
+    vr.add_argument("--seed", type=int, default=0)
+    vr.add_argument("--rollouts", type=int, default=30)
+    vr.add_argument("--workers", type=int, default=1)
+    vr.add_argument("--out", required=True)
     args = ap.parse_args()
     t0 = time.time()
     load = os.getloadavg()
-    result = content(args) if args.cmd == "content" else variants(args)
+    commands = {
+        "content": content,
+        "variants": variants,
+        "paper-runs": paper_runs,
+        "val-rollouts": val_rollouts,
+    }
+    result = commands[args.cmd](args)
     report = {
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, no GPU",
         "command": "benchmarks/bench_retrieval_help.py " + " ".join(os.sys.argv[1:]),

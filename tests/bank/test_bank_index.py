@@ -43,6 +43,16 @@ def test_exact_search_matches_brute_force_and_pads():
     assert (i[:, 3:] == -1).all() and np.isneginf(s[:, 3:]).all() and (i[:, :3] >= 0).all()
 
 
+@pytest.mark.parametrize("keep", [0.3, 0.999])
+def test_exact_search_over_row_subset(keep):
+    x, q = clustered(1000), clustered(20, seed=1)
+    allowed = np.random.default_rng(3).random(1000) < keep
+    allowed[:4] = False  # the first chunk's best rows may be excluded
+    s, i = exact_search(x, q, 10, rows=np.flatnonzero(allowed).astype(np.int64), chunk=128)
+    np.testing.assert_array_equal(i, brute(x, q, 10, allowed))
+    np.testing.assert_allclose(s, np.take_along_axis(q @ x.T, i, axis=1), rtol=1e-5)
+
+
 @pytest.mark.parametrize("kind", ["hnsw", "ivf"])
 def test_approximate_recall_at_10_against_exact(kind):
     data = clustered(10_200, d=64, centres=100)  # queries: held-out points of the same mixture

@@ -10,8 +10,15 @@ import raea.eval.rollout as rollout
 from raea.cli import main
 from raea.eval.cells import CellKey, cell_path
 from raea.eval.policies import LeakageError, load_policy
-from raea.eval.rollout import SEED_STRIDE, eval_env_seed, evaluate_policy
+from raea.eval.rollout import (
+    SEED_STRIDE,
+    eval_env_seed,
+    evaluate_policy,
+    rollout_from_seeds,
+    validation_seeds,
+)
 from raea.eval.video import read_mp4_frames
+from raea.sim.collect import episode_seed
 from raea.sim.metaworld import EVAL_SEED_BASE
 
 TASK = "drawer-open-v3"
@@ -189,3 +196,15 @@ def test_parse_seeds():
     for bad in ("", "1,1", "-2", "a"):
         with pytest.raises(ValueError):
             parse_seeds(bad)
+
+
+def test_validation_rollouts_start_from_the_given_seeds(tmp_path, expert_run, random_run):
+    seeds = validation_seeds(TASK, 3)
+    assert len(set(seeds)) == 3 and max(seeds) < EVAL_SEED_BASE
+    assert seeds[0] == episode_seed(2, TASK, 0, 0)  # the first held-out demo's start (raea collect --seed 2)
+    got = rollout_from_seeds(expert_run, TASK, seeds)
+    assert [r.env_seed for r in got] == seeds and all(r.success for r in got)
+    assert [r.success for r in rollout_from_seeds(random_run, TASK, seeds[:1])] == [False]
+    assert not any(tmp_path.rglob("cells"))  # validation writes nothing
+    with pytest.raises(ValueError, match="validation env seeds"):
+        rollout_from_seeds(expert_run, TASK, [EVAL_SEED_BASE])  # an evaluation seed is refused

@@ -28,7 +28,14 @@ from raea.eval.policies import (
     read_run_config,
     write_run_config,
 )
-from raea.eval.rollout import EvalRun, eval_env_seed, evaluate_policy, run_episode
+from raea.eval.rollout import (
+    EvalRun,
+    eval_env_seed,
+    evaluate_policy,
+    rollout_from_seeds,
+    run_episode,
+    validation_seeds,
+)
 from raea.eval.stats import Outcome, Spread, Summary, format_table, spread, summarise, wilson_interval
 
 __all__ = [
@@ -56,10 +63,12 @@ __all__ = [
     "load_policy",
     "policy_checksum",
     "read_run_config",
+    "rollout_from_seeds",
     "run_episode",
     "save_cell",
     "spread",
     "summarise",
+    "validation_seeds",
     "wilson_interval",
     "write_run_config",
 ]

@@ -39,6 +39,8 @@ from raea.eval.policies import (
 from raea.eval.video import tile_cameras, write_mp4
 
 SEED_STRIDE = 100_000
+VALIDATION_SEED_BASE = 2
+"""Collection base seed of the held-out demonstrations, whose starts :func:`validation_seeds` returns."""
 """Environment seeds per evaluation seed index (so seed indices never share a rollout)."""
 
 DEFAULT_VIDEO_CAMERAS = ("corner",)
@@ -476,3 +478,64 @@ def evaluate_policy(
         progress=progress,
         render=render,
     )
+
+
+def validation_seeds(task: str, n: int, base: int = VALIDATION_SEED_BASE) -> list[int]:
+    """``n`` start seeds of ``task`` for validation rollouts: the first-try seeds of collection base ``base``.
+
+    The default base (2) is the one the held-out demonstrations are collected with (``raea collect ...
+    --seed 2``), so the first of these starts are theirs and the rest are unused starts of the same base:
+    below ``EVAL_SEED_BASE`` (never an evaluation seed) and apart from the training demos' base 0.
+    """
+    from raea.sim.collect import episode_seed
+
+    return [episode_seed(base, task, i, 0) for i in range(n)]
+
+
+def rollout_from_seeds(
+    run_dir: str | Path,
+    task: str,
+    env_seeds: Sequence[int],
+    *,
+    max_steps: int = 500,
+    workers: int = 1,
+    progress: bool = False,
+) -> list[RolloutRecord]:
+    """Rolls a policy run out on ``task`` from the given env seeds (e.g. :func:`validation_seeds`).
+
+    For choosing settings without touching the evaluation seeds: nothing is written to disk. The leakage
+    guard runs as for an evaluation (no start may be one of the run's demonstrations, the bank may not hold
+    ``task``).
+
+    Returns:
+        one record per seed, in the order of ``env_seeds``.
+    """
+    from raea.sim.metaworld import EVAL_SEED_BASE, instructions
+
+    seeds = [int(s) for s in env_seeds]
+    if not seeds or any(not 0 <= s < EVAL_SEED_BASE for s in seeds):
+        raise ValueError(
+            f"validation env seeds must be a non-empty list in [0, {EVAL_SEED_BASE}), got {seeds[:5]}"
+        )
+    cfg = read_run_config(run_dir)
+    check_leakage(cfg, [task], seeds)
+    key = CellKey("validation", task, cfg.num_demos, cfg.seed, cfg.method)
+    texts = instructions(task)
+    jobs = [
+        RolloutJob(
+            str(run_dir),
+            cfg.cameras,
+            cfg.image_size,
+            cfg.pointcloud_points,
+            key,
+            0,
+            i,
+            s,
+            texts[i % len(texts)],
+            None,
+            None,
+        )
+        for i, s in enumerate(seeds)
+    ]
+    done = {job.rollout_index: rec for job, rec in _execute(jobs, max_steps, True, workers, progress)}
+    return [done[i] for i in range(len(jobs))]
