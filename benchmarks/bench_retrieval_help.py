@@ -1,7 +1,7 @@
 """Why does (or doesn't) retrieval help on Meta-World? The measurements behind issue 5's answer.
 
-Two subcommands, both on held-out demonstrations of the evaluated tasks (collected with their own seed
-base, disjoint from the training demos and far below the evaluation seeds; never evaluation rollouts):
+Four subcommands, all on held-out demonstrations of the evaluated tasks or their starts (collected with their
+own seed base, disjoint from the training demos and far below the evaluation seeds; never evaluation rollouts):
 
 ``content``: what the retrieved fragments carry, without any training. For every frame of the held-out
 demos, the bank is queried as the policy would (query modes both / text / image, diversity rule 0.9 or
@@ -21,11 +21,21 @@ closed, as plain BC); and the observation modalities ``--observation image+point
 (the point-cloud variant reads ``demos/<task>-<n>-pointcloud`` and ``<val>/<task>-pointcloud``: the same
 episodes collected again with ``--pointcloud``).
 
+``paper-runs``: the held-out error of the reproduce run's own RAEA and BC runs next to their (already
+finished) evaluation cells: does the error rank policies as rollouts do? Reads the evaluation, chooses nothing.
+
+``val-rollouts``: rolls trained variant runs out from the same validation starts of each task
+(:func:`raea.eval.validation_seeds`) and tabulates successes with Wilson intervals.
+
     .venv/bin/python benchmarks/bench_retrieval_help.py content --work out/reproduce-metaworld-paper \\
         --val out/val --out benchmarks/results/retrieval_help_content.json
     .venv/bin/python benchmarks/bench_retrieval_help.py variants --work out/reproduce-metaworld-paper \\
         --val out/val --tasks assembly-v3,button-press-topdown-v3,hammer-v3 --steps 2000 \\
         --out benchmarks/results/retrieval_help_variants.json
+    .venv/bin/python benchmarks/bench_retrieval_help.py paper-runs --work out/reproduce-metaworld-paper \\
+        --val out/val --out benchmarks/results/retrieval_help_paper_runs.json
+    .venv/bin/python benchmarks/bench_retrieval_help.py val-rollouts --arms bc=out/retrieval-help/bc,raea=out/retrieval-help/raea \\
+        --tasks assembly-v3,button-press-topdown-v3,hammer-v3 --out benchmarks/results/retrieval_help_val_rollouts_2000.json
 
 ``--val DIR`` holds one LeRobot dataset per task (``DIR/<task>``), e.g. made with
 ``raea collect metaworld --tasks hammer-v3 --episodes 10 --seed 2 --out out/val/hammer-v3 ...``.
@@ -335,6 +345,7 @@ def val_rollouts(args: argparse.Namespace) -> dict:
                     "env_seeds": seeds,
                     "success": [r.success for r in recs],
                     "steps": [r.steps for r in recs],
+                    "seconds": [r.seconds for r in recs],
                 }
                 saved.write_text(json.dumps(cached))
             per_task[task] = sum(cached["success"])
