@@ -39,9 +39,9 @@ from raea.eval.policies import (
 from raea.eval.video import tile_cameras, write_mp4
 
 SEED_STRIDE = 100_000
+"""Environment seeds per evaluation seed index (so seed indices never share a rollout)."""
 VALIDATION_SEED_BASE = 2
 """Collection base seed of the held-out demonstrations, whose starts :func:`validation_seeds` returns."""
-"""Environment seeds per evaluation seed index (so seed indices never share a rollout)."""
 
 DEFAULT_VIDEO_CAMERAS = ("corner",)
 """Cameras recorded for a policy that sees none (the scripted expert)."""
