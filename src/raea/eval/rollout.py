@@ -7,7 +7,8 @@ Rollouts of one or many policy runs (:func:`evaluate_runs`) run in one process p
 policy lazily and keep the most recent ones; each finished cell is written to disk atomically, and cells
 already on disk with the same parameters are skipped (resume). Cameras are rendered only for the steps
 whose observation the policy reads (``needs_observation``, e.g. once per action chunk) or when a video is
-recorded; the results are the same as rendering every step.
+recorded; the results are the same as rendering every step. For choosing settings, :func:`rollout_from_seeds`
+rolls a run out from validation starts (:func:`validation_seeds`, below the evaluation seeds) and writes nothing.
 """
 
 from __future__ import annotations
