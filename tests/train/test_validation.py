@@ -78,3 +78,22 @@ def test_train_writes_val_mse_and_refuses_shared_episodes(tmp_path):
         run_training(TrainCmd(out=tmp_path / "run2", val_demos=shared, **common), encoder=enc)
     with pytest.raises(FileNotFoundError, match="--val-demos"):
         TrainCmd(out=tmp_path / "run3", val_demos=tmp_path / "nope", **common)
+
+
+def test_validation_rollouts_start_from_the_held_out_demos_seed(tmp_path):
+    from raea.eval.rollout import validation_seeds
+    from raea.train.validate import validation_rollouts
+
+    run = tmp_path / "expert"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"policy_type": "expert", "image_size": 32}))
+    kw = dict(embodiment=EMB, fps=10.0, robot_type="sawyer", source="toy", cameras=CAMS)
+    with LeRobotWriter(tmp_path / "val", fingerprint={"seed": 5}, **kw) as w:
+        w.add_episode(make_episode("drawer-open-v3", 0))
+    got = validation_rollouts(run, tmp_path / "val", 2, workers=1, progress=False)
+    seeds = validation_seeds("drawer-open-v3", 2, 5)  # the demos' collection seed, not the default 2
+    assert seeds != validation_seeds("drawer-open-v3", 2)
+    assert got["seed_base"] == 5 and got["success_rate"] == 1.0
+    assert got["per_task"] == {"drawer-open-v3": {"successes": 2, "n": 2, "env_seeds": seeds}}
+    with pytest.raises(ValueError, match="no collection seed"):
+        validation_rollouts(run, _write(tmp_path / "plain", [1]), 2, workers=1, progress=False)

@@ -4,7 +4,9 @@
 held-out demos through the generator, with retrieval as at inference (no query dropout; the run's own
 query mode and diversity rule), and report the masked MSE of the predicted H-step chunk, in normalised
 units (``val_mse``, those of the training loss) and in raw action units (``val_mse_raw``, the one to
-compare methods by). Settings are chosen on this, never on evaluation rollouts.
+compare methods by). Settings are chosen on this, never on evaluation rollouts. ``--rollouts N`` adds
+closed-loop validation: N rollouts per task from the held-out demos' starts and further unused starts of
+their collection seed (below the evaluation seeds), since a lower held-out error need not mean more successes.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from typing import Any
 
 import tyro
 
+from raea.eval.policies import LeakageError
 from raea.policy.configuration_raea import parse_observation
 from raea.train.data import DemoBatchSource, demo_features, validation_mse
 
@@ -124,6 +127,48 @@ def validate_run(
     )
 
 
+def validation_rollouts(
+    run: str | Path, val_demos: str | Path, n: int, workers: int = 2, progress: bool = True
+) -> dict:
+    """Rolls a run out from ``n`` validation starts per task of its held-out demos (closed-loop validation).
+
+    The starts are those of the held-out demos' collection seed (``raea collect ... --seed S``,
+    :func:`raea.eval.validation_seeds`): the held-out demos' own starts, then unused ones of that seed.
+    They are below the evaluation seeds; the leakage guard keeps the run's training demos out.
+
+    Returns:
+        ``{"per_task": {task: {"successes", "n", "env_seeds"}}, "successes", "n", "success_rate", "seed_base"}``.
+    """
+    from raea.datasets.lerobot import LeRobotDataset
+    from raea.eval import rollout_from_seeds, validation_seeds
+
+    if n < 1:
+        raise ValueError(f"--rollouts must be >= 1, got {n}")
+    ds = LeRobotDataset(val_demos)
+    base = ((ds.raea or {}).get("fingerprint") or {}).get("seed")
+    if not isinstance(base, int):
+        raise ValueError(
+            f"{val_demos}: the held-out demos record no collection seed (meta/raea.json fingerprint.seed); "
+            "validation rollouts need demos made by 'raea collect'"
+        )
+    tasks = sorted({str(ds.episode_meta(i)["task"]) for i in range(len(ds))})
+    per_task: dict[str, dict[str, Any]] = {}
+    total = count = 0
+    for task in tasks:
+        seeds = validation_seeds(task, n, base)
+        recs = rollout_from_seeds(run, task, seeds, workers=workers, progress=progress)
+        wins = sum(r.success for r in recs)
+        per_task[task] = {"successes": wins, "n": len(recs), "env_seeds": seeds}
+        total, count = total + wins, count + len(recs)
+    return {
+        "per_task": per_task,
+        "successes": total,
+        "n": count,
+        "success_rate": total / count,
+        "seed_base": base,
+    }
+
+
 @dataclass(frozen=True)
 class ValidateCmd:
     """Held-out action-chunk error of a trained RAEA run.
@@ -132,12 +177,18 @@ class ValidateCmd:
         policy: the run folder (from ``raea train``).
         demos: held-out demonstrations of the run's tasks (never its training demos).
         cache_dir: feature cache root (default: $RAEA_CACHE/features or ~/.cache/raea/features).
+        rollouts: also roll the run out in the simulator from this many validation starts per task: the
+            held-out demos' own starts, then unused ones of their collection seed; never evaluation seeds.
+            Held-out action error and rollout success can disagree (BENCHMARKS.md); 0 = no rollouts.
+        workers: processes for the rollouts.
         progress: show progress bars.
     """
 
     policy: Path
     demos: Path
     cache_dir: Path | None = None
+    rollouts: int = 0
+    workers: int = 2
     progress: bool = True
 
 
@@ -148,8 +199,13 @@ def cli(argv: list[str], prog: str) -> int:
         for path, what in ((cmd.policy, "--policy"), (cmd.demos, "--demos")):
             if not path.exists():
                 raise FileNotFoundError(f"{what} {str(path)!r} does not exist")
-        print(json.dumps(validate_run(cmd.policy, cmd.demos, cmd.cache_dir, cmd.progress), indent=2))
+        out = validate_run(cmd.policy, cmd.demos, cmd.cache_dir, cmd.progress)
+        if cmd.rollouts:
+            out["val_rollouts"] = validation_rollouts(
+                cmd.policy, cmd.demos, cmd.rollouts, cmd.workers, cmd.progress
+            )
+        print(json.dumps(out, indent=2))
         return 0
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, FileNotFoundError, LeakageError) as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
