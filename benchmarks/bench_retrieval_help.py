@@ -17,9 +17,10 @@ runs trained before that metric existed are re-validated with ``raea validate``)
 ``--diversity``, ``--query``, ``--cross-attention literal``, ``--instruction text+audio``, and a
 "same-task bank" (the bank is the task's own larger demo set; own episode excluded in training), which
 tells whether the fusion can use relevant fragments when they exist; ``--fusion-gate`` (the fusion starts
-closed, as plain BC); and the observation modalities ``--observation image+pointcloud|image+video``
-(the point-cloud variant reads ``demos/<task>-<n>-pointcloud`` and ``<val>/<task>-pointcloud``: the same
-episodes collected again with ``--pointcloud``).
+closed, as plain BC); ``--fragment-dropout 0.5`` (each retrieved fragment emptied with p = 0.5 in
+training); and the observation modalities ``--observation image+pointcloud|image+video`` (the point-cloud
+variant reads ``demos/<task>-<n>-pointcloud`` and ``<val>/<task>-pointcloud``: the same episodes collected
+again with ``--pointcloud``).
 
 ``paper-runs``: the held-out error of the reproduce run's own RAEA and BC runs next to their (already
 finished) evaluation cells: does the error rank policies as rollouts do? Reads the evaluation, chooses nothing.
@@ -186,6 +187,7 @@ VARIANTS: dict[str, list[str]] = {
     "raea-literal": ["--bank", "{bank}", "--cross-attention", "literal"],
     "raea-text-audio": ["--bank", "{bank}", "--instruction", "text+audio"],
     "raea-fusion-gate": ["--bank", "{bank}", "--fusion-gate"],
+    "raea-fragment-dropout": ["--bank", "{bank}", "--fragment-dropout", "0.5"],
     "raea-obs-pointcloud": ["--bank", "{bank}", "--observation", "image+pointcloud"],
     "raea-obs-video": ["--bank", "{bank}", "--observation", "image+video"],
     "bc-obs-pointcloud": ["--k", "0", "--observation", "image+pointcloud"],
@@ -325,7 +327,8 @@ def val_rollouts(args: argparse.Namespace) -> dict:
     Each arm is ``label=FOLDER`` with runs ``FOLDER/<task>-<demos>-seed<seed>`` (as ``variants`` writes
     them); every run is rolled out from the same ``--rollouts`` starts of each task
     (:func:`raea.eval.validation_seeds`: the held-out demos' starts, then unused ones of their base).
-    Results are cached per run (``val_rollouts.json``), so a rerun only does new arms.
+    Results are cached per run (``val_rollouts.json`` in the run, or ``--cache/<label>/<run>.json`` to
+    leave the run folders untouched, e.g. the paper run's), so a rerun only does new arms.
     """
     from raea.eval import rollout_from_seeds, validation_seeds
     from raea.eval.stats import wilson_interval
@@ -337,7 +340,8 @@ def val_rollouts(args: argparse.Namespace) -> dict:
         for task in args.tasks.split(","):
             run = Path(folder) / f"{task}-{args.demos}-seed{args.seed}"
             seeds = validation_seeds(task, args.rollouts)
-            saved = run / "val_rollouts.json"
+            saved = Path(args.cache) / label / f"{run.name}.json" if args.cache else run / "val_rollouts.json"
+            saved.parent.mkdir(parents=True, exist_ok=True)
             cached = json.loads(saved.read_text()) if saved.exists() else {}
             if cached.get("env_seeds") != seeds:
                 recs = rollout_from_seeds(run, task, seeds, workers=args.workers)
@@ -387,6 +391,7 @@ def main() -> None:
     vr.add_argument("--seed", type=int, default=0)
     vr.add_argument("--rollouts", type=int, default=30)
     vr.add_argument("--workers", type=int, default=1)
+    vr.add_argument("--cache", help="cache folder for the per-run results (default: inside each run)")
     vr.add_argument("--out", required=True)
     args = ap.parse_args()
     t0 = time.time()

@@ -110,6 +110,32 @@ def test_retrieval_excludes_own_episode_and_batches_fit_the_contract(world) -> N
     )
 
 
+def test_fragment_dropout_empties_whole_fragments_in_training_only(world) -> None:
+    root, enc, demos, bank_dir = world
+    bank = MemoryBank.open(bank_dir)
+    feats = cache_features(LeRobotDataset(demos), enc, list(CAMS), root / "cache", progress=False)
+    cfg = RAEAConfig(d_model=32, k=3, fragment_length=4, chunk=2, image_tokens=16)
+    norm = demo_normalizer(feats, bank)
+    retriever = Retriever(bank, enc, RetrieverConfig(k=3))
+
+    def source(p: float, training: bool = True) -> DemoBatchSource:
+        return DemoBatchSource(feats, cfg, norm, retriever, seed=0, training=training, fragment_dropout=p)
+
+    full, half, none = source(0.0).batch(2, 200), source(0.5).batch(2, 200), source(1.0).batch(2, 200)
+    assert full["ret_valid"].all()
+    assert not none["ret_valid"].any() and not none["ret_step_mask"].any()
+    # the same samples and the same retrieval, fragments emptied independently with p = 0.5
+    assert torch.equal(half["action"], full["action"])
+    kept = half["ret_valid"]
+    assert 0.4 < kept.float().mean() < 0.6 and torch.equal(
+        half["ret_actions"][kept], full["ret_actions"][kept]
+    )
+    assert float(half["ret_actions"][~kept].abs().sum()) == 0.0
+    assert next(source(1.0, training=False).batches_in_order(8))["ret_valid"].all()  # validation: no dropout
+    with pytest.raises(ValueError, match="fragment_dropout"):
+        source(1.5)
+
+
 def test_missing_stats_for_a_bank_embodiment_is_an_error(world) -> None:
     root, enc, demos, bank_dir = world
     bank = MemoryBank.open(bank_dir)
@@ -127,6 +153,8 @@ def test_bad_arguments_are_named(tmp_path) -> None:
         TrainCmd(demos=tmp_path, out=tmp_path / "run", cross_attention="literl")
     with pytest.raises(ValueError, match="'paper'"):
         TrainCmd(demos=tmp_path, out=tmp_path / "run", preset="papr")
+    with pytest.raises(ValueError, match="--fragment-dropout.*1.5"):
+        TrainCmd(demos=tmp_path, out=tmp_path / "run", fragment_dropout=1.5)
 
 
 def test_policy_queries_instruction_first_then_observation_and_queues_chunks(world) -> None:

@@ -68,6 +68,8 @@ class TrainCmd:
         query: retrieval query: "both" (instruction + observation at the first frame, then observation;
             the paper's), "text" (the instruction at every step) or "image" (the observation at every step).
         diversity: the retriever's diversity threshold (paper: 0.9); a value >= 1 turns the rule off.
+        fragment_dropout: probability of emptying each retrieved fragment of a training sample (whole-
+            fragment dropout; 0 = off, the paper's; not in the paper, an investigation variant).
         instruction: instruction modality (paper Table 2): "text" (default), "audio" (spoken by espeak-ng,
             heard by whisper, text-encoded) or "text+audio" (both vectors, summed and normalised).
         observation: main-branch observation (paper Table 2): "image" (default), "image+pointcloud" (the
@@ -101,6 +103,7 @@ class TrainCmd:
     status: str = "all"
     query: str = "both"
     diversity: float = 0.9
+    fragment_dropout: float = 0.0
     instruction: str = "text"
     observation: str = "image"
     video_frames: int = DEFAULT_VIDEO_FRAMES
@@ -127,6 +130,8 @@ class TrainCmd:
             raise ValueError(f"--diversity must be >= -1 (>= 1 turns the rule off), got {self.diversity}")
         if self.k < 0:
             raise ValueError(f"--k must be >= 0, got {self.k}")
+        if not 0.0 <= self.fragment_dropout <= 1.0:
+            raise ValueError(f"--fragment-dropout must be in [0, 1], got {self.fragment_dropout}")
         if self.steps is not None and self.steps < 1:
             raise ValueError(f"--steps must be >= 1, got {self.steps}")
         if not self.demos.exists():
@@ -246,7 +251,15 @@ def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
     normalizer = demo_normalizer(features, bank)
     rcfg = RetrieverConfig(k=max(config.k, 1), diversity_threshold=cmd.diversity_threshold)
     retriever = Retriever(bank, encoder, rcfg) if bank is not None else None
-    source = DemoBatchSource(features, config, normalizer, retriever, seed=cmd.seed, query=cmd.query)
+    source = DemoBatchSource(
+        features,
+        config,
+        normalizer,
+        retriever,
+        seed=cmd.seed,
+        query=cmd.query,
+        fragment_dropout=cmd.fragment_dropout,
+    )
     meta = _run_meta(cmd, dataset, cameras, features, bank, encoder, rcfg)
     t_features = time.perf_counter() - t0
     torch.manual_seed(cmd.seed)

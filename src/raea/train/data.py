@@ -433,10 +433,13 @@ class DemoBatchSource:
     end masked). Retrieval query (paper §3.2, ``query="both"``): instruction + observation at an episode's
     first frame, observation only afterwards; ``"text"`` / ``"image"``: the instruction / the observation
     at every step (:func:`query_inputs`); query dropout in training; the sample's own episode is excluded.
-    The retrieval of all samples is recomputed once per epoch (one batched call per episode).
+    The retrieval of all samples is recomputed once per epoch (one batched call per episode). With
+    ``fragment_dropout`` p > 0, each retrieved fragment of a training batch is emptied with probability p
+    (whole-fragment dropout; not in the paper), so the generator also learns from fewer fragments.
 
     Raises:
-        ValueError: ``config.k > 0`` without a retriever, or ``query`` not in :data:`QUERY_MODES`.
+        ValueError: ``config.k > 0`` without a retriever, ``query`` not in :data:`QUERY_MODES`, or
+            ``fragment_dropout`` outside [0, 1].
     """
 
     def __init__(
@@ -448,12 +451,16 @@ class DemoBatchSource:
         seed: int = 0,
         query: str = "both",
         training: bool = True,
+        fragment_dropout: float = 0.0,
     ) -> None:
         if config.retrieval and retriever is None:
             raise ValueError(f"config.k={config.k} needs a retriever (a bank); pass k=0 for plain BC")
         _choice("query", query, QUERY_MODES)
+        if not 0.0 <= fragment_dropout <= 1.0:
+            raise ValueError(f"fragment_dropout must be in [0, 1], got {fragment_dropout!r}")
         self.features, self.config, self.normalizer = features, config, normalizer
         self.retriever, self.seed, self.query, self.training = retriever, seed, query, training
+        self.fragment_dropout = fragment_dropout
         self.index = np.asarray([(e, t) for e, f in enumerate(features) for t in range(f.length)], np.int64)
         self._epoch: tuple[int, np.ndarray, np.ndarray] | None = None  # (epoch, paraphrase, ids)
 
@@ -487,25 +494,31 @@ class DemoBatchSource:
         """The batch of ``step``: samples drawn with a ``(seed, step)`` generator."""
         per_epoch = max(1, len(self.index) // batch_size)
         para, ids = self._epoch_state(step // per_epoch)
-        pick = np.random.default_rng([self.seed, step]).integers(0, len(self.index), batch_size)
-        return self._gather(pick, para, ids)
+        rng = np.random.default_rng([self.seed, step])
+        pick = rng.integers(0, len(self.index), batch_size)
+        ret = ids[pick]
+        if self.training and self.fragment_dropout > 0:
+            ret = np.where(rng.random(ret.shape) < self.fragment_dropout, -1, ret)  # -1 = empty slot
+        return self._gather(pick, para[pick], ret)
 
     def batches_in_order(self, batch_size: int) -> Iterator[dict[str, Tensor]]:
         """Every sample once, in order, with epoch 0's paraphrases and retrieval (validation)."""
         para, ids = self._epoch_state(0)
         for lo in range(0, len(self.index), batch_size):
-            yield self._gather(np.arange(lo, min(lo + batch_size, len(self.index))), para, ids)
+            pick = np.arange(lo, min(lo + batch_size, len(self.index)))
+            yield self._gather(pick, para[pick], ids[pick])
 
-    def _gather(self, pick: np.ndarray, para: np.ndarray, ids: np.ndarray) -> dict[str, Tensor]:
+    def _gather(self, pick: np.ndarray, para: np.ndarray, ret_ids: np.ndarray) -> dict[str, Tensor]:
+        """The samples ``pick`` with their paraphrase indices and retrieved ids ``(len(pick), k)``."""
         c, H = self.config, self.config.chunk
         cols: dict[str, list[np.ndarray]] = {
             k: [] for k in ("obs_tokens", "instr_vec", "proprio", "action", "steps", "pc_tokens", "video_vec")
         }
-        for s in pick:
+        for s, p in zip(pick, para, strict=True):
             e, t = self.index[s]
             f = self.features[e]
             cols["obs_tokens"].append(np.asarray(f.tokens[t], np.float32))
-            cols["instr_vec"].append(f.instr[para[s]])
+            cols["instr_vec"].append(f.instr[p])
             cols["proprio"].append(self.normalizer.normalize("proprio", f.proprio[t], f.embodiment))
             span = np.clip(np.arange(t, t + H), 0, f.length - 1)
             cols["action"].append(self.normalizer.normalize("action", f.actions[span], f.embodiment))
@@ -532,9 +545,7 @@ class DemoBatchSource:
         if c.retrieval:
             assert self.retriever is not None
             out.update(
-                gather_retrieved(
-                    self.retriever.bank, ids[pick], self.normalizer.retrieved(), fs[0].embodiment
-                )
+                gather_retrieved(self.retriever.bank, ret_ids, self.normalizer.retrieved(), fs[0].embodiment)
             )
         return {key: torch.from_numpy(np.ascontiguousarray(v)) for key, v in out.items()}
 
