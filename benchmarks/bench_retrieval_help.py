@@ -344,7 +344,9 @@ def val_rollouts(args: argparse.Namespace) -> dict:
             saved.parent.mkdir(parents=True, exist_ok=True)
             cached = json.loads(saved.read_text()) if saved.exists() else {}
             if cached.get("env_seeds") != seeds:
-                recs = rollout_from_seeds(run, task, seeds, workers=args.workers)
+                recs = rollout_from_seeds(
+                    run, task, seeds, workers=args.workers, task_in_bank=args.task_in_bank
+                )
                 cached = {
                     "env_seeds": seeds,
                     "success": [r.success for r in recs],
@@ -392,6 +394,12 @@ def main() -> None:
     vr.add_argument("--rollouts", type=int, default=30)
     vr.add_argument("--workers", type=int, default=1)
     vr.add_argument("--cache", help="cache folder for the per-run results (default: inside each run)")
+    vr.add_argument(
+        "--task-in-bank",
+        action="store_true",
+        help="allow banks that hold the rolled-out task (the same-task-bank positive control), as long as "
+        "none of their episodes started at the validation starts",
+    )
     vr.add_argument("--out", required=True)
     args = ap.parse_args()
     t0 = time.time()

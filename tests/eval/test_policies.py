@@ -120,17 +120,17 @@ def test_leakage_guard_needs_the_bank_to_exist(tmp_path):
         check_leakage(cfg, ["assembly-v3"], [1_000_000_000])
 
 
-def test_leakage_guard_refuses_demos_recorded_at_an_evaluation_seed(tmp_path):
+def _drawer_demos(path, seeds):
+    """A LeRobot dataset of tiny drawer-open-v3 episodes started at ``seeds``."""
     from raea.datasets.lerobot import LeRobotWriter
     from raea.schema import EmbodimentSpec, Episode
 
     emb = EmbodimentSpec("sawyer-metaworld", ("dx", "dy", "dz", "g"), ("x", "y", "z", "o"))
     rng = np.random.default_rng(0)
-    demos = tmp_path / "demos"
     with LeRobotWriter(
-        demos, embodiment=emb, fps=80.0, robot_type="sawyer", source="metaworld", cameras={"corner": (16, 16)}
+        path, embodiment=emb, fps=80.0, robot_type="sawyer", source="metaworld", cameras={"corner": (16, 16)}
     ) as w:
-        for k, seed in enumerate([7, 1_000_000_001]):
+        for k, seed in enumerate(seeds):
             w.add_episode(
                 Episode(
                     "metaworld",
@@ -144,8 +144,31 @@ def test_leakage_guard_refuses_demos_recorded_at_an_evaluation_seed(tmp_path):
                     seed=seed,
                 )
             )
+    return path
+
+
+def test_leakage_guard_refuses_demos_recorded_at_an_evaluation_seed(tmp_path):
+    demos = _drawer_demos(tmp_path / "demos", [7, 1_000_000_001])
     cfg = read_run_config(make_run(tmp_path, "p", {"policy_type": "mlp", "demos_path": str(demos)}))
     with pytest.raises(LeakageError, match=r"\('drawer-open-v3', 1000000001\)"):
         check_leakage(cfg, ["drawer-open-v3"], [1_000_000_000, 1_000_000_001])
     check_leakage(cfg, ["drawer-open-v3"], [1_000_000_000])  # other eval seeds: allowed
     check_leakage(cfg, ["hammer-v3"], [1_000_000_001])  # same seed, other task: a different episode
+
+
+def test_validation_may_use_a_same_task_bank_whose_episodes_start_elsewhere(tmp_path, no_bank_module):
+    src = _drawer_demos(tmp_path / "bank-demos", [3, 4])
+    bank = tmp_path / "bank"
+    bank.mkdir()
+    manifest = {"tasks": {"drawer-open-v3": 2}, "sources": {"metaworld": {"datasets": {str(src): "x"}}}}
+    (bank / "manifest.json").write_text(json.dumps(manifest))
+    cfg = read_run_config(make_run(tmp_path, "p", {"policy_type": "random", "bank_path": str(bank)}))
+    with pytest.raises(LeakageError, match="evaluated task"):
+        check_leakage(cfg, ["drawer-open-v3"], [10, 11])  # an evaluation never allows it
+    check_leakage(cfg, ["drawer-open-v3"], [10, 11], task_in_bank=True)
+    with pytest.raises(LeakageError, match=r"\('drawer-open-v3', 4\)"):
+        check_leakage(cfg, ["drawer-open-v3"], [4, 10], task_in_bank=True)
+    manifest["sources"]["metaworld"]["datasets"] = {str(tmp_path / "moved"): "x"}
+    (bank / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(FileNotFoundError, match="moved"):
+        check_leakage(cfg, ["drawer-open-v3"], [10, 11], task_in_bank=True)

@@ -303,19 +303,48 @@ def _demo_episodes(demos: Path) -> set[tuple[str, int]]:
     return out
 
 
-def check_leakage(cfg: RunConfig, tasks: Sequence[str], env_seeds: Iterable[int]) -> None:
+def bank_source_datasets(bank: Path) -> list[Path]:
+    """The dataset folders a memory bank was built from (its manifest's ``sources.*.datasets``)."""
+    manifest = bank / "manifest.json"
+    if not manifest.is_file():
+        raise FileNotFoundError(f"bank {str(bank)!r} has no manifest.json; cannot check it for leakage")
+    sources = json.loads(manifest.read_text()).get("sources", {})
+    return [Path(d) for src in sources.values() for d in src.get("datasets", {})]
+
+
+def check_leakage(
+    cfg: RunConfig, tasks: Sequence[str], env_seeds: Iterable[int], *, task_in_bank: bool = False
+) -> None:
     """Refuses an evaluation whose data leaks into the policy.
 
     Args:
         cfg: the policy's run config.
         tasks: evaluated tasks.
         env_seeds: environment seeds of the evaluation rollouts.
+        task_in_bank: for validation rollouts only (:func:`raea.eval.rollout_from_seeds`), never for an
+            evaluation: the bank may hold the evaluated tasks (the positive control of a memory of the
+            task's own demonstrations), but none of the datasets it was built from may hold an episode
+            started at one of ``env_seeds``.
 
     Raises:
         LeakageError: naming the overlapping tasks or (task, seed) episodes.
+        FileNotFoundError: the bank, or with ``task_in_bank`` one of its source datasets, is missing.
     """
     evaluated = {(t, s) for t in tasks for s in env_seeds}
-    if cfg.bank_path is not None:
+    if cfg.bank_path is not None and task_in_bank:
+        for ds in bank_source_datasets(cfg.bank_path):
+            if not ds.exists():
+                raise FileNotFoundError(
+                    f"bank {str(cfg.bank_path)!r}: its source dataset {str(ds)!r} does not exist; cannot "
+                    "check the bank's episodes against the rollout starts"
+                )
+            started = sorted(_demo_episodes(ds) & evaluated)
+            if started:
+                raise LeakageError(
+                    f"policy {str(cfg.run_dir)!r}: its memory bank {str(cfg.bank_path)!r} holds episode(s) "
+                    f"(task, env seed) {started[:5]} from {str(ds)!r}, started where the rollouts start"
+                )
+    elif cfg.bank_path is not None:
         bank_tasks, bank_eps = bank_contents(cfg.bank_path)
         overlap = sorted(bank_tasks & set(tasks))
         if overlap:

@@ -501,12 +501,14 @@ def rollout_from_seeds(
     max_steps: int = 500,
     workers: int = 1,
     progress: bool = False,
+    task_in_bank: bool = False,
 ) -> list[RolloutRecord]:
     """Rolls a policy run out on ``task`` from the given env seeds (e.g. :func:`validation_seeds`).
 
     For choosing settings without touching the evaluation seeds: nothing is written to disk. The leakage
     guard runs as for an evaluation (no start may be one of the run's demonstrations, the bank may not hold
-    ``task``).
+    ``task``). ``task_in_bank=True`` lets the bank hold ``task`` (a positive control: a memory of the task's
+    own demonstrations) as long as none of its episodes started at ``env_seeds``.
 
     Returns:
         one record per seed, in the order of ``env_seeds``.
@@ -519,7 +521,7 @@ def rollout_from_seeds(
             f"validation env seeds must be a non-empty list in [0, {EVAL_SEED_BASE}), got {seeds[:5]}"
         )
     cfg = read_run_config(run_dir)
-    check_leakage(cfg, [task], seeds)
+    check_leakage(cfg, [task], seeds, task_in_bank=task_in_bank)
     key = CellKey("validation", task, cfg.num_demos, cfg.seed, cfg.method)
     texts = instructions(task)
     jobs = [
