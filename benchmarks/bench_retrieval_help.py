@@ -89,14 +89,16 @@ def content(args: argparse.Namespace) -> dict:
     from raea.train.data import demo_normalizer, query_inputs
 
     work = Path(args.work)
-    bank = MemoryBank.open(work / "bank")
+    pattern = args.bank or str(work / "bank")
+    bank = MemoryBank.open(pattern.format(task=args.tasks.split(",")[0]))
     ident = bank.manifest["encoder"]
     enc = load_encoders(("text", "image"), dim=int(ident["dim"]), seed=int(ident["seed"]))
     H, k = args.chunk, args.k
-    pay_all = bank.payload(np.arange(len(bank)))
     rng = np.random.default_rng(0)
     results = []
     for task in args.tasks.split(","):
+        bank = MemoryBank.open(pattern.format(task=task))
+        pay_all = bank.payload(np.arange(len(bank)))
         train = _features(work / "demos" / f"{task}-{args.demos}", enc)
         val = _features(Path(args.val) / task, enc)
         dims = train[0].action_mask
@@ -108,7 +110,11 @@ def content(args: argparse.Namespace) -> dict:
         tr_idx = np.concatenate(
             [np.stack([np.full(f.length, e), np.arange(f.length)], 1) for e, f in enumerate(train)]
         )
-        row: dict[str, Any] = {"task": task, "val_frames": int(sum(f.length for f in val))}
+        row: dict[str, Any] = {
+            "task": task,
+            "val_frames": int(sum(f.length for f in val)),
+            "bank_fragments": len(bank),
+        }
         errs: dict[str, list[np.ndarray]] = {
             k: []
             for k in (
@@ -168,8 +174,7 @@ def content(args: argparse.Namespace) -> dict:
             flush=True,
         )
     return {
-        "bank_fragments": len(bank),
-        "bank_tasks": len(bank.manifest.get("tasks", [])),
+        "bank": pattern,
         "chunk": H,
         "k": k,
         "tasks": results,
@@ -376,6 +381,11 @@ def main() -> None:
     c = sub.choices["content"]
     c.add_argument("--k", type=int, default=4)
     c.add_argument("--chunk", type=int, default=4)
+    c.add_argument(
+        "--bank",
+        help="bank to query instead of WORK/bank; {task} is filled in, e.g. out/retrieval-help/banks/{task}-25 "
+        "(the same-task banks of the variants)",
+    )
     v = sub.choices["variants"]
     v.add_argument("--variants", default=",".join(VARIANTS))
     v.add_argument("--runs", default="out/retrieval-help", help="where the variant runs go")
