@@ -68,8 +68,8 @@ class TrainCmd:
         query: retrieval query: "both" (instruction + observation at the first frame, then observation;
             the paper's), "text" (the instruction at every step) or "image" (the observation at every step).
         diversity: the retriever's diversity threshold (paper: 0.9); a value >= 1 turns the rule off.
-        fragment_dropout: probability of emptying each retrieved fragment of a training sample (whole-
-            fragment dropout; 0 = off, the paper's; not in the paper, an investigation variant).
+        fragment_dropout: probability of emptying each retrieved fragment of a training sample
+            (whole-fragment dropout; 0 = off, the paper's; not in the paper, an investigation variant).
         instruction: instruction modality (paper Table 2): "text" (default), "audio" (spoken by espeak-ng,
             heard by whisper, text-encoded) or "text+audio" (both vectors, summed and normalised).
         observation: main-branch observation (paper Table 2): "image" (default), "image+pointcloud" (the
