@@ -44,6 +44,22 @@ def test_verdict_pairs_cells_by_task_and_seed(tmp_path):
     assert "90.0%" in line and "50.0%" in line and "+40.0 points" in line
 
 
+def test_verdict_judges_the_difference_interval_not_overlapping_rate_intervals(tmp_path):
+    # 23/30 vs 15/30: the Wilson intervals overlap ([59-88] and [33-67]) yet the difference's
+    # interval, [+2.3, +47.1], excludes 0. 16/30 vs 14/30 is no clear difference.
+    cells = [
+        _cell("raea", "hammer-v3", 0, 23, n=30),
+        _cell("bc", "hammer-v3", 0, 15, n=30),
+        _cell("raea", "hammer-v3", 0, 16, n=30, demos=25),
+        _cell("bc", "hammer-v3", 0, 14, n=30, demos=25),
+    ]
+    lines = _report(tmp_path, cells).splitlines()
+    line10 = next(ln for ln in lines if ln.startswith("- 10 demos, RAEA vs bc"))
+    line25 = next(ln for ln in lines if ln.startswith("- 25 demos, RAEA vs bc"))
+    assert "+26.7 points [+2.3, +47.1]" in line10 and line10.endswith("RAEA better)")
+    assert "+6.7 points [-17.6, +29.9]" in line25 and line25.endswith("no clear difference)")
+
+
 def test_per_seed_difference_with_two_seeds(tmp_path):
     cells = [
         _cell("raea", "hammer-v3", 0, 8),

@@ -4,7 +4,15 @@ import math
 
 import pytest
 
-from raea.eval.stats import ALL_TASKS_LABEL, Outcome, format_table, spread, summarise, wilson_interval
+from raea.eval.stats import (
+    ALL_TASKS_LABEL,
+    Outcome,
+    difference_interval,
+    format_table,
+    spread,
+    summarise,
+    wilson_interval,
+)
 
 # Reference values: statsmodels.stats.proportion.proportion_confint(k, n, alpha=0.05, method="wilson").
 WILSON_REFERENCE = {
@@ -86,3 +94,30 @@ def test_summarise_pools_rollouts_and_spreads_over_seeds():
 def test_summarise_refuses_duplicate_cells():
     with pytest.raises(ValueError, match="duplicate"):
         summarise([_o("a-v3", 0, 1, 2), _o("a-v3", 0, 2, 2)])
+
+
+# Newcombe (1998), Statistics in Medicine 17:873-890, Table II, method 10 (hybrid score), to 4 decimals.
+NEWCOMBE_REFERENCE = {
+    (56, 70, 48, 80): (0.0524, 0.3339),
+    (9, 10, 3, 10): (0.1705, 0.8090),
+    (5, 56, 0, 29): (-0.0381, 0.1926),
+    (0, 10, 0, 20): (-0.1611, 0.2775),
+    (10, 10, 0, 20): (0.6791, 1.0),
+}
+
+
+@pytest.mark.parametrize("counts", list(NEWCOMBE_REFERENCE))
+def test_difference_interval_matches_newcombe(counts):
+    low, high = difference_interval(*counts)
+    ref_low, ref_high = NEWCOMBE_REFERENCE[counts]
+    assert low == pytest.approx(ref_low, abs=5e-5)
+    assert high == pytest.approx(ref_high, abs=5e-5)
+
+
+def test_difference_interval_is_antisymmetric_and_rejects_impossible_counts():
+    lo, hi = difference_interval(20, 30, 25, 30)
+    lo2, hi2 = difference_interval(25, 30, 20, 30)
+    assert (lo, hi) == pytest.approx((-hi2, -lo2))
+    assert lo < 20 / 30 - 25 / 30 < hi
+    with pytest.raises(ValueError, match="31"):
+        difference_interval(31, 30, 0, 30)

@@ -36,7 +36,16 @@ from raea.eval.rollout import (
     run_episode,
     validation_seeds,
 )
-from raea.eval.stats import Outcome, Spread, Summary, format_table, spread, summarise, wilson_interval
+from raea.eval.stats import (
+    Outcome,
+    Spread,
+    Summary,
+    difference_interval,
+    format_table,
+    spread,
+    summarise,
+    wilson_interval,
+)
 
 __all__ = [
     "POLICY_TYPES",
@@ -55,6 +64,7 @@ __all__ = [
     "Summary",
     "cell_path",
     "check_leakage",
+    "difference_interval",
     "eval_env_seed",
     "evaluate_policy",
     "format_table",

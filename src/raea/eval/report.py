@@ -16,7 +16,15 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from raea.eval.stats import ALL_TASKS_LABEL, Outcome, Summary, spread, summarise, wilson_interval
+from raea.eval.stats import (
+    ALL_TASKS_LABEL,
+    Outcome,
+    Summary,
+    difference_interval,
+    spread,
+    summarise,
+    wilson_interval,
+)
 
 
 def _fmt(s: Summary | None) -> str:
@@ -93,12 +101,25 @@ def _videos(cells: Sequence[Any], work: Path, out: Path, per_method: int = 1) ->
     return kept
 
 
+def _pooled(
+    table: Mapping[tuple[str, int | None, str, int], tuple[int, int]],
+    method: str,
+    demos: int,
+    cells: Sequence[tuple[str, int]],
+    seed: int | None = None,
+) -> tuple[int, int]:
+    """(successes, rollouts) of ``method`` pooled over the (task, seed) ``cells`` (one seed if given)."""
+    picked = [table[(method, demos, t, s)] for t, s in cells if seed is None or s == seed]
+    return sum(k for k, _ in picked), sum(r for _, r in picked)
+
+
 def _verdict(outcomes: Sequence[Outcome], demos_list: Sequence[int], methods: Sequence[str]) -> list[str]:
     """One line per (demos, baseline): RAEA against the baseline on the (task, training seed) pairs both have.
 
     Pairing keeps a partial run honest: a method with more finished seeds is not compared on cells the
-    other lacks. Each line gives the pooled rates with Wilson intervals and the paired difference per
-    training seed (mean ± std over seeds).
+    other lacks. Each line gives the pooled rates with Wilson intervals, their difference with Newcombe's
+    95% interval (the verdict: a difference only where it excludes 0) and the difference per training seed
+    (mean ± std over seeds: the pooled interval does not hold training noise).
     """
     table = {(o.method, o.demos, o.task, o.train_seed): (o.successes, o.rollouts) for o in outcomes}
     lines = []
@@ -110,34 +131,25 @@ def _verdict(outcomes: Sequence[Outcome], demos_list: Sequence[int], methods: Se
             common = sorted(ours_keys & {(t, s) for (mm, d, t, s) in table if mm == m and d == n})
             if not common:
                 continue
-            a = [table[("raea", n, t, s)] for t, s in common]
-            b = [table[(m, n, t, s)] for t, s in common]
-            ra, rb = sum(x for x, _ in a) / sum(y for _, y in a), sum(x for x, _ in b) / sum(y for _, y in b)
-            (la, ha), (lb, hb) = (wilson_interval(sum(x for x, _ in v), sum(y for _, y in v)) for v in (a, b))
+            (ka, na), (kb, nb) = _pooled(table, "raea", n, common), _pooled(table, m, n, common)
+            ra, rb = ka / na, kb / nb
+            (la, ha), (lb, hb) = wilson_interval(ka, na), wilson_interval(kb, nb)
+            lo, hi = difference_interval(ka, na, kb, nb)
             seeds = sorted({s for _, s in common})
             per_seed = []
             for seed in seeds:
-                pa = [table[("raea", n, t, s)] for t, s in common if s == seed]
-                pb = [table[(m, n, t, s)] for t, s in common if s == seed]
-                per_seed.append(
-                    100
-                    * (
-                        sum(x for x, _ in pa) / sum(y for _, y in pa)
-                        - sum(x for x, _ in pb) / sum(y for _, y in pb)
-                    )
+                (ka_s, na_s), (kb_s, nb_s) = (
+                    _pooled(table, "raea", n, common, seed),
+                    _pooled(table, m, n, common, seed),
                 )
+                per_seed.append(100 * (ka_s / na_s - kb_s / nb_s))
             sp = spread(per_seed)
-            overlap = la <= hb and lb <= ha
-            word = (
-                "intervals overlap: no clear difference"
-                if overlap
-                else ("RAEA better" if ra > rb else "RAEA worse")
-            )
+            word = "no clear difference" if lo <= 0 <= hi else ("RAEA better" if ra > rb else "RAEA worse")
             seed_txt = f"; per-seed difference {sp.mean:+.1f} ± {sp.std:.1f}" if sp.n > 1 else ""
             lines.append(
                 f"- {n} demos, RAEA vs {m} ({len(common)} task×seed cells, seeds {','.join(map(str, seeds))}): "
                 f"{100 * ra:.1f}% [{100 * la:.0f}–{100 * ha:.0f}] vs {100 * rb:.1f}% [{100 * lb:.0f}–{100 * hb:.0f}] "
-                f"({100 * (ra - rb):+.1f} points{seed_txt}; {word})"
+                f"({100 * (ra - rb):+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]{seed_txt}; {word})"
             )
     return lines
 

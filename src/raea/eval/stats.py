@@ -2,7 +2,8 @@
 
 The paper reports mean success over runs; we add what a reader needs to judge it (DESIGN.md, evaluation
 protocol): the mean and spread (sample std, min, max) of the per-training-seed success rates, and a 95%
-Wilson score interval on the rollouts pooled over seeds. Never a single lucky seed.
+Wilson score interval on the rollouts pooled over seeds; comparisons get Newcombe's 95% interval on the
+difference of two rates. Never a single lucky seed.
 """
 
 from __future__ import annotations
@@ -47,6 +48,27 @@ def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, floa
     low = 0.0 if successes == 0 else max(0.0, centre - half)
     high = 1.0 if successes == n else min(1.0, centre + half)
     return low, high
+
+
+def difference_interval(
+    successes_a: int, n_a: int, successes_b: int, n_b: int, z: float = Z95
+) -> tuple[float, float]:
+    """95% interval for the difference of two independent success rates, ``a - b``.
+
+    Newcombe's hybrid score interval (Newcombe 1998, "Interval estimation for the difference between
+    independent proportions", method 10): it combines the two Wilson intervals, so it stays inside
+    [-1, 1] and behaves at 0 and n successes, where the plain normal (Wald) interval does not.
+    "RAEA is better than BC" needs this interval to exclude 0; two overlapping Wilson intervals do not
+    show that the rates are equal.
+
+    Raises:
+        ValueError: if either count is impossible (see :func:`wilson_interval`).
+    """
+    la, ha = wilson_interval(successes_a, n_a, z)
+    lb, hb = wilson_interval(successes_b, n_b, z)
+    pa, pb = successes_a / n_a, successes_b / n_b
+    d = pa - pb
+    return d - math.hypot(pa - la, hb - pb), d + math.hypot(ha - pa, pb - lb)
 
 
 @dataclass(frozen=True)
