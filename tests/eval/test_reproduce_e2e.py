@@ -50,6 +50,20 @@ def test_rerun_skips_finished_work(smoke, capsys):
     assert len([c for c in load_cells(work / "eval") if c.key.method in ("raea", "bc")]) == 2
 
 
+def test_report_only_rewrites_the_report_from_finished_cells_and_runs_nothing(smoke, capsys):
+    work, report, args = smoke
+    (report / "report.md").unlink()
+    cells_before = sorted((work / "eval" / "cells").rglob("*.json"))
+    assert main([*args, "--report-only"]) == 0
+    err = capsys.readouterr().err
+    assert "| raea |" in (report / "report.md").read_text()
+    assert "[reproduce] raea " not in err and "report from 2 finished cells" in err
+    assert sorted((work / "eval" / "cells").rglob("*.json")) == cells_before
+    # cells evaluated with other rollouts are not this preset's: nothing to report, and it says so
+    assert main([*args, "--report-only", "--rollouts", "5"]) == 1
+    assert "no group of this preset is finished" in capsys.readouterr().err
+
+
 def test_bank_never_holds_an_evaluated_task():
     from dataclasses import replace
 

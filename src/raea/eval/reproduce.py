@@ -218,6 +218,8 @@ class ReproduceConfig:
             ``train_workers`` > 1; 1 when sharing the cores).
         train_workers: training runs at a time, each in its own process (2 workers x 1 thread fill a 2-core
             machine: one run at 1 thread leaves a core idle, one run at 2 threads gains little).
+        report_only: run nothing; rewrite the report from the finished groups' evaluation cells in
+            ``work`` (give the options of the run that made them), e.g. after a change to the report.
     """
 
     suite: Literal["metaworld"] = "metaworld"
@@ -233,6 +235,7 @@ class ReproduceConfig:
     skip_ablations: bool = False
     train_threads: int | None = None
     train_workers: int = 1
+    report_only: bool = False
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -448,12 +451,65 @@ def eval_group(p: Preset, work: Path, jobs: Sequence[Job], workers: int) -> list
     return list(result.cells)
 
 
+def finished_cells(p: Preset, work: Path, jobs: Sequence[Job]) -> list:
+    """The stored evaluation cells of ``jobs`` that this preset's evaluation would reuse as they are.
+
+    A cell counts when its key is a job's, it came from that job's run folder, and it was evaluated with
+    the preset's rollouts, evaluation seeds and step limit; any other stored cell is ignored.
+    """
+    from raea.eval.cells import CellKey, load_cells
+
+    wanted = {CellKey("metaworld", j.task, j.demos, j.seed, j.method): j.run.resolve() for j in jobs}
+    return [
+        c
+        for c in load_cells(work / "eval")
+        if wanted.get(c.key) == Path(c.policy).resolve()
+        and (c.params.rollouts, c.params.seeds, c.params.max_steps) == (p.rollouts, (0,), p.max_steps)
+    ]
+
+
+def _report_only(p: Preset, work: Path, report_dir: Path) -> int:
+    """Rewrites the report the run wrote after its last finished group (every run of it has its cell)."""
+    from raea.eval.report import write_report
+
+    if not (work / "eval").is_dir():
+        raise ValueError(
+            f"--report-only: no evaluation cells under {work / 'eval'}; run the reproduction first"
+        )
+    groups = plan(p, work)
+    cells, done, left = [], [], []
+    for label, jobs in groups:
+        found = finished_cells(p, work, jobs)
+        if len(found) == len(jobs):
+            cells += found
+            done.append(label)
+        else:
+            left.append(label)
+    if not cells:
+        raise ValueError(f"--report-only: no group of this preset is finished in {work / 'eval'}")
+    report = write_report(
+        cells,
+        p,
+        work=work,
+        out=report_dir,
+        main_methods=p.methods,
+        ablations=ABLATIONS,
+        notes=METHOD_NOTES,
+        progress={"groups_done": done, "groups_left": left},
+    )
+    print(report.read_text())
+    print(f"[reproduce] report from {len(cells)} finished cells: {report}", file=sys.stderr)
+    return 0
+
+
 def run(cfg: ReproduceConfig) -> int:
     """Runs every stage of the reproduction, rewriting the report after each group; prints the main table."""
     from raea.eval.report import write_report
 
     p = cfg.resolved()
     work = cfg.work_dir
+    if cfg.report_only:
+        return _report_only(p, work, cfg.report_dir)
     work.mkdir(parents=True, exist_ok=True)
     (work / "preset.json").write_text(json.dumps(asdict(p), indent=2))
     t0 = time.time()
