@@ -58,6 +58,10 @@ def test_verdict_judges_the_difference_interval_not_overlapping_rate_intervals(t
     line25 = next(ln for ln in lines if ln.startswith("- 25 demos, RAEA vs bc"))
     assert "+26.7 points [+2.3, +47.1]" in line10 and line10.endswith("RAEA better)")
     assert "+6.7 points [-17.6, +29.9]" in line25 and line25.endswith("no clear difference)")
+    # both ran from the same 30 starts; raea succeeded on starts 0-22, bc on 0-14: 8 discordant, all raea's
+    assert (
+        "from the same 30 starts RAEA alone succeeded on 8, bc alone on 0 (exact McNemar p = 0.008)" in line10
+    )
 
 
 def test_per_seed_difference_with_two_seeds(tmp_path):

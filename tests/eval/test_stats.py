@@ -9,6 +9,7 @@ from raea.eval.stats import (
     Outcome,
     difference_interval,
     format_table,
+    mcnemar_exact,
     spread,
     summarise,
     wilson_interval,
@@ -121,3 +122,12 @@ def test_difference_interval_is_antisymmetric_and_rejects_impossible_counts():
     assert lo < 20 / 30 - 25 / 30 < hi
     with pytest.raises(ValueError, match="31"):
         difference_interval(31, 30, 0, 30)
+
+
+def test_mcnemar_exact_known_answers():
+    assert mcnemar_exact(1, 9) == pytest.approx(2 * (1 + 10) / 2**10)  # 0.021484375, as statsmodels gives
+    assert mcnemar_exact(9, 1) == mcnemar_exact(1, 9)
+    assert mcnemar_exact(0, 0) == 1.0 and mcnemar_exact(33, 32) == 1.0
+    assert mcnemar_exact(0, 8) == pytest.approx(2 / 2**8)
+    with pytest.raises(ValueError, match="-1"):
+        mcnemar_exact(-1, 3)

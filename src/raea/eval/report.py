@@ -21,6 +21,7 @@ from raea.eval.stats import (
     Outcome,
     Summary,
     difference_interval,
+    mcnemar_exact,
     spread,
     summarise,
     wilson_interval,
@@ -113,13 +114,34 @@ def _pooled(
     return sum(k for k, _ in picked), sum(r for _, r in picked)
 
 
-def _verdict(outcomes: Sequence[Outcome], demos_list: Sequence[int], methods: Sequence[str]) -> list[str]:
+Starts = Mapping[tuple[str, int | None, str, int, int], bool]
+"""(method, demos, task, training seed, environment seed) -> success: every rollout, to pair by start."""
+
+
+def _paired(
+    starts: Starts, method: str, demos: int, cells: Sequence[tuple[str, int]]
+) -> tuple[int, int, int]:
+    """(pairs, RAEA alone succeeded, ``method`` alone succeeded) over the rollouts both ran from one start."""
+    keys = set(cells)
+    pairs = [
+        (ok, starts[(method, d, t, s, e)])
+        for (m, d, t, s, e), ok in starts.items()
+        if m == "raea" and d == demos and (t, s) in keys and (method, d, t, s, e) in starts
+    ]
+    return len(pairs), sum(a and not b for a, b in pairs), sum(b and not a for a, b in pairs)
+
+
+def _verdict(
+    outcomes: Sequence[Outcome], demos_list: Sequence[int], methods: Sequence[str], starts: Starts
+) -> list[str]:
     """One line per (demos, baseline): RAEA against the baseline on the (task, training seed) pairs both have.
 
     Pairing keeps a partial run honest: a method with more finished seeds is not compared on cells the
     other lacks. Each line gives the pooled rates with Wilson intervals, their difference with Newcombe's
     95% interval (the verdict: a difference only where it excludes 0) and the difference per training seed
-    (mean ± std over seeds: the pooled interval does not hold training noise).
+    (mean ± std over seeds: the pooled interval does not hold training noise). Where both ran from the same
+    starts (the evaluation seeds are the same for every method), the paired outcomes add an exact McNemar
+    test: only the starts where one succeeded and the other failed tell the two apart.
     """
     table = {(o.method, o.demos, o.task, o.train_seed): (o.successes, o.rollouts) for o in outcomes}
     lines = []
@@ -146,6 +168,13 @@ def _verdict(outcomes: Sequence[Outcome], demos_list: Sequence[int], methods: Se
             sp = spread(per_seed)
             word = "no clear difference" if lo <= 0 <= hi else ("RAEA better" if ra > rb else "RAEA worse")
             seed_txt = f"; per-seed difference {sp.mean:+.1f} ± {sp.std:.1f}" if sp.n > 1 else ""
+            pairs, only_ours, only_theirs = _paired(starts, m, n, common)
+            if pairs:
+                pv = mcnemar_exact(only_ours, only_theirs)
+                seed_txt += (
+                    f"; from the same {pairs} starts RAEA alone succeeded on {only_ours}, {m} alone on "
+                    f"{only_theirs} (exact McNemar {'p < 0.001' if pv < 0.001 else f'p = {pv:.3f}'})"
+                )
             lines.append(
                 f"- {n} demos, RAEA vs {m} ({len(common)} task×seed cells, seeds {','.join(map(str, seeds))}): "
                 f"{100 * ra:.1f}% [{100 * la:.0f}–{100 * ha:.0f}] vs {100 * rb:.1f}% [{100 * lb:.0f}–{100 * hb:.0f}] "
@@ -186,6 +215,11 @@ def write_report(
     """
     out.mkdir(parents=True, exist_ok=True)
     outcomes = [c.outcome() for c in cells]
+    starts = {
+        (c.key.method, c.key.demos, c.key.task, c.key.train_seed, r.env_seed): r.success
+        for c in cells
+        for r in c.rollouts
+    }
     rows = summarise(outcomes)
     tasks, demos_list = list(preset.tasks), sorted({c.key.demos for c in cells if c.key.demos is not None})
     md = [
@@ -207,7 +241,7 @@ def write_report(
     md += [
         "## Does retrieval help here?",
         "",
-        *(_verdict(outcomes, demos_list, main_methods) or ["- not enough cells yet"]),
+        *(_verdict(outcomes, demos_list, main_methods, starts) or ["- not enough cells yet"]),
         "",
     ]
     if demos_list:

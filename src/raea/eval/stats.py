@@ -3,7 +3,8 @@
 The paper reports mean success over runs; we add what a reader needs to judge it (DESIGN.md, evaluation
 protocol): the mean and spread (sample std, min, max) of the per-training-seed success rates, and a 95%
 Wilson score interval on the rollouts pooled over seeds; comparisons get Newcombe's 95% interval on the
-difference of two rates. Never a single lucky seed.
+difference of two rates and, where two policies ran from the same starts, an exact McNemar test on the
+paired outcomes. Never a single lucky seed.
 """
 
 from __future__ import annotations
@@ -69,6 +70,19 @@ def difference_interval(
     pa, pb = successes_a / n_a, successes_b / n_b
     d = pa - pb
     return d - math.hypot(pa - la, hb - pb), d + math.hypot(ha - pa, pb - lb)
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value for paired binary outcomes (e.g. two policies from the same starts).
+
+    Only the discordant pairs count: ``only_a`` starts where a alone succeeded, ``only_b`` where b alone
+    did. Under "a and b are equally good" each discordant pair goes either way with probability 1/2, so
+    the p-value is twice the binomial tail of the smaller count (at most 1; 1.0 with no discordant pair).
+    """
+    if only_a < 0 or only_b < 0:
+        raise ValueError(f"discordant counts must be >= 0, got only_a={only_a}, only_b={only_b}")
+    n, k = only_a + only_b, min(only_a, only_b)
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n)
 
 
 @dataclass(frozen=True)
