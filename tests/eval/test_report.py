@@ -39,7 +39,7 @@ def test_verdict_pairs_cells_by_task_and_seed(tmp_path):
         _cell("bc", "drawer-open-v3", 1, 0),
     ]
     text = _report(tmp_path, cells)
-    line = next(ln for ln in text.splitlines() if ln.startswith("- 10 demos, RAEA vs bc"))
+    line = next(ln for ln in text.splitlines() if ln.startswith("- 10 demos, raea vs bc"))
     assert "1 task×seed cells, seeds 0" in line
     assert "90.0%" in line and "50.0%" in line and "+40.0 points" in line
 
@@ -54,13 +54,13 @@ def test_verdict_judges_the_difference_interval_not_overlapping_rate_intervals(t
         _cell("bc", "hammer-v3", 0, 14, n=30, demos=25),
     ]
     lines = _report(tmp_path, cells).splitlines()
-    line10 = next(ln for ln in lines if ln.startswith("- 10 demos, RAEA vs bc"))
-    line25 = next(ln for ln in lines if ln.startswith("- 25 demos, RAEA vs bc"))
-    assert "+26.7 points [+2.3, +47.1]" in line10 and line10.endswith("RAEA better)")
+    line10 = next(ln for ln in lines if ln.startswith("- 10 demos, raea vs bc"))
+    line25 = next(ln for ln in lines if ln.startswith("- 25 demos, raea vs bc"))
+    assert "+26.7 points [+2.3, +47.1]" in line10 and line10.endswith("raea better)")
     assert "+6.7 points [-17.6, +29.9]" in line25 and line25.endswith("no clear difference)")
     # both ran from the same 30 starts; raea succeeded on starts 0-22, bc on 0-14: 8 discordant, all raea's
     assert (
-        "from the same 30 starts RAEA alone succeeded on 8, bc alone on 0 (exact McNemar p = 0.008)" in line10
+        "from the same 30 starts raea alone succeeded on 8, bc alone on 0 (exact McNemar p = 0.008)" in line10
     )
 
 

@@ -208,3 +208,19 @@ def test_validation_rollouts_start_from_the_given_seeds(tmp_path, expert_run, ra
     assert not any(tmp_path.rglob("cells"))  # validation writes nothing
     with pytest.raises(ValueError, match="validation env seeds"):
         rollout_from_seeds(expert_run, TASK, [EVAL_SEED_BASE])  # an evaluation seed is refused
+
+
+def test_cli_compares_the_first_policy_with_the_others_from_the_same_starts(
+    tmp_path, expert_run, capsys, monkeypatch
+):
+    # the comparison pairs cells by (task, training seed): the random policy gets the expert's seed, 0
+    random_run = make_run(tmp_path, "random0", {"policy_type": "random", "image_size": 64, "seed": 0})
+    monkeypatch.chdir(tmp_path)
+    argv = ["eval", "--policy", str(expert_run), "--policy", str(random_run), "--tasks", TASK]
+    assert main([*argv, "--rollouts", "2", "--seeds", "0", "--videos", "0", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "expert against each other policy" in out
+    line = next(ln for ln in out.splitlines() if ln.startswith("- ") and "expert vs random" in ln)
+    assert (
+        "100.0%" in line and "0.0%" in line and "from the same 2 starts expert alone succeeded on 2" in line
+    )

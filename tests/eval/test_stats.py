@@ -7,7 +7,9 @@ import pytest
 from raea.eval.stats import (
     ALL_TASKS_LABEL,
     Outcome,
+    compare,
     difference_interval,
+    format_comparison,
     format_table,
     mcnemar_exact,
     spread,
@@ -131,3 +133,23 @@ def test_mcnemar_exact_known_answers():
     assert mcnemar_exact(0, 8) == pytest.approx(2 / 2**8)
     with pytest.raises(ValueError, match="-1"):
         mcnemar_exact(-1, 3)
+
+
+def test_compare_pairs_cells_and_starts_both_methods_have():
+    a = {0: True, 1: True, 2: True, 3: False}
+    b = {0: True, 1: False, 2: False, 3: False, 9: True}  # start 9 only b ran: not a pair
+    by_start = {
+        ("raea", 10, "t", 0): a,
+        ("bc", 10, "t", 0): b,
+        ("bc", 10, "t", 1): {0: True},  # a seed raea lacks: left out
+        ("raea", 25, "t", 0): {0: True},  # another demo count: left out
+    }
+    c = compare(by_start, "raea", "bc", 10)
+    assert c is not None and c.cells == (("t", 0),)
+    assert (c.ours_successes, c.ours_rollouts, c.theirs_successes, c.theirs_rollouts) == (3, 4, 2, 5)
+    assert (c.pairs, c.only_ours, c.only_theirs) == (4, 2, 0)
+    assert c.p_paired == pytest.approx(0.5)
+    assert (c.diff_low, c.diff_high) == pytest.approx(difference_interval(3, 4, 2, 5))
+    assert c.verdict == "no clear difference"
+    assert compare(by_start, "raea", "mlp", 10) is None
+    assert "raea vs bc (1 task×seed cells, seeds 0)" in format_comparison(c)

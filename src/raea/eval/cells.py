@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from raea.atomic import write_json_atomic
-from raea.eval.stats import Outcome
+from raea.eval.stats import CellId, Outcome
 
 CELL_SCHEMA_VERSION = 1
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
@@ -156,6 +156,15 @@ class CellResult:
     @property
     def rate(self) -> float:
         return self.successes / self.n if self.rollouts else 0.0
+
+    @property
+    def cell_id(self) -> CellId:
+        """(method, demos, task, training seed), the key :func:`raea.eval.stats.compare` pairs cells by."""
+        return (self.key.method, self.key.demos, self.key.task, self.key.train_seed)
+
+    def by_start(self) -> dict[int, bool]:
+        """Environment seed -> success, to pair these rollouts with another policy's from the same starts."""
+        return {r.env_seed: r.success for r in self.rollouts}
 
     def outcome(self) -> Outcome:
         """The pooled counts for :func:`raea.eval.stats.summarise`."""

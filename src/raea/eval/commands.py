@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import difflib
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
@@ -20,7 +21,7 @@ from typing import Annotated
 import tyro
 
 from raea.eval.cells import CellResult
-from raea.eval.stats import format_table, summarise
+from raea.eval.stats import Comparison, compare, format_comparison, format_table, summarise
 
 SUITES = ("metaworld",)
 DEFAULT_TASKS = {"metaworld": "r3m5"}
@@ -121,8 +122,21 @@ def run(cfg: EvalConfig) -> int:
         )
     print()
     print(format_table(summarise([c.outcome() for c in cells])))
+    comparisons = _comparisons(cells)
+    if comparisons:
+        print(f"\n{comparisons[0].ours} against each other policy (95% intervals; paired by start):")
+        print("\n".join(f"- {c.demos} demos, {format_comparison(c)}" for c in comparisons))
     print(f"\ncells: {Path(cfg.out) / 'cells'}")
     return 0
+
+
+def _comparisons(cells: Sequence[CellResult]) -> list[Comparison]:
+    """The first policy's method against every other method, at each demo count both were evaluated at."""
+    methods = list(dict.fromkeys(c.key.method for c in cells))
+    by_start = {c.cell_id: c.by_start() for c in cells}
+    demos = list(dict.fromkeys(c.key.demos for c in cells if c.key.method == methods[0])) if cells else []
+    found = (compare(by_start, methods[0], m, n) for n in demos for m in methods[1:])
+    return [c for c in found if c is not None]
 
 
 def cli(argv: list[str], prog: str) -> int:

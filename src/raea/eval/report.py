@@ -16,16 +16,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from raea.eval.stats import (
-    ALL_TASKS_LABEL,
-    Outcome,
-    Summary,
-    difference_interval,
-    mcnemar_exact,
-    spread,
-    summarise,
-    wilson_interval,
-)
+from raea.eval.stats import ALL_TASKS_LABEL, CellId, Summary, compare, format_comparison, summarise
 
 
 def _fmt(s: Summary | None) -> str:
@@ -102,84 +93,23 @@ def _videos(cells: Sequence[Any], work: Path, out: Path, per_method: int = 1) ->
     return kept
 
 
-def _pooled(
-    table: Mapping[tuple[str, int | None, str, int], tuple[int, int]],
-    method: str,
-    demos: int,
-    cells: Sequence[tuple[str, int]],
-    seed: int | None = None,
-) -> tuple[int, int]:
-    """(successes, rollouts) of ``method`` pooled over the (task, seed) ``cells`` (one seed if given)."""
-    picked = [table[(method, demos, t, s)] for t, s in cells if seed is None or s == seed]
-    return sum(k for k, _ in picked), sum(r for _, r in picked)
-
-
-Starts = Mapping[tuple[str, int | None, str, int, int], bool]
-"""(method, demos, task, training seed, environment seed) -> success: every rollout, to pair by start."""
-
-
-def _paired(
-    starts: Starts, method: str, demos: int, cells: Sequence[tuple[str, int]]
-) -> tuple[int, int, int]:
-    """(pairs, RAEA alone succeeded, ``method`` alone succeeded) over the rollouts both ran from one start."""
-    keys = set(cells)
-    pairs = [
-        (ok, starts[(method, d, t, s, e)])
-        for (m, d, t, s, e), ok in starts.items()
-        if m == "raea" and d == demos and (t, s) in keys and (method, d, t, s, e) in starts
-    ]
-    return len(pairs), sum(a and not b for a, b in pairs), sum(b and not a for a, b in pairs)
-
-
 def _verdict(
-    outcomes: Sequence[Outcome], demos_list: Sequence[int], methods: Sequence[str], starts: Starts
+    by_start: Mapping[CellId, Mapping[int, bool]], demos_list: Sequence[int], methods: Sequence[str]
 ) -> list[str]:
-    """One line per (demos, baseline): RAEA against the baseline on the (task, training seed) pairs both have.
+    """One line per (demos, baseline): RAEA against the baseline (:func:`raea.eval.stats.compare`).
 
-    Pairing keeps a partial run honest: a method with more finished seeds is not compared on cells the
-    other lacks. Each line gives the pooled rates with Wilson intervals, their difference with Newcombe's
-    95% interval (the verdict: a difference only where it excludes 0) and the difference per training seed
-    (mean ± std over seeds: the pooled interval does not hold training noise). Where both ran from the same
-    starts (the evaluation seeds are the same for every method), the paired outcomes add an exact McNemar
-    test: only the starts where one succeeded and the other failed tell the two apart.
+    Only the (task, training seed) cells both have count, so a partial run stays honest. Each line gives the
+    pooled rates with Wilson intervals, their difference with Newcombe's 95% interval (the verdict: a
+    difference only where it excludes 0), the difference per training seed (the pooled interval leaves
+    training noise out) and, as every method rolls out from the same evaluation starts, an exact McNemar
+    test on the paired starts: only those where one succeeded and the other failed tell the two apart.
     """
-    table = {(o.method, o.demos, o.task, o.train_seed): (o.successes, o.rollouts) for o in outcomes}
     lines = []
     for n in demos_list:
-        ours_keys = {(t, s) for (m, d, t, s) in table if m == "raea" and d == n}
         for m in methods:
-            if m == "raea":
-                continue
-            common = sorted(ours_keys & {(t, s) for (mm, d, t, s) in table if mm == m and d == n})
-            if not common:
-                continue
-            (ka, na), (kb, nb) = _pooled(table, "raea", n, common), _pooled(table, m, n, common)
-            ra, rb = ka / na, kb / nb
-            (la, ha), (lb, hb) = wilson_interval(ka, na), wilson_interval(kb, nb)
-            lo, hi = difference_interval(ka, na, kb, nb)
-            seeds = sorted({s for _, s in common})
-            per_seed = []
-            for seed in seeds:
-                (ka_s, na_s), (kb_s, nb_s) = (
-                    _pooled(table, "raea", n, common, seed),
-                    _pooled(table, m, n, common, seed),
-                )
-                per_seed.append(100 * (ka_s / na_s - kb_s / nb_s))
-            sp = spread(per_seed)
-            word = "no clear difference" if lo <= 0 <= hi else ("RAEA better" if ra > rb else "RAEA worse")
-            seed_txt = f"; per-seed difference {sp.mean:+.1f} ± {sp.std:.1f}" if sp.n > 1 else ""
-            pairs, only_ours, only_theirs = _paired(starts, m, n, common)
-            if pairs:
-                pv = mcnemar_exact(only_ours, only_theirs)
-                seed_txt += (
-                    f"; from the same {pairs} starts RAEA alone succeeded on {only_ours}, {m} alone on "
-                    f"{only_theirs} (exact McNemar {'p < 0.001' if pv < 0.001 else f'p = {pv:.3f}'})"
-                )
-            lines.append(
-                f"- {n} demos, RAEA vs {m} ({len(common)} task×seed cells, seeds {','.join(map(str, seeds))}): "
-                f"{100 * ra:.1f}% [{100 * la:.0f}–{100 * ha:.0f}] vs {100 * rb:.1f}% [{100 * lb:.0f}–{100 * hb:.0f}] "
-                f"({100 * (ra - rb):+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]{seed_txt}; {word})"
-            )
+            c = compare(by_start, "raea", m, n) if m != "raea" else None
+            if c is not None:
+                lines.append(f"- {n} demos, {format_comparison(c)}")
     return lines
 
 
@@ -215,11 +145,6 @@ def write_report(
     """
     out.mkdir(parents=True, exist_ok=True)
     outcomes = [c.outcome() for c in cells]
-    starts = {
-        (c.key.method, c.key.demos, c.key.task, c.key.train_seed, r.env_seed): r.success
-        for c in cells
-        for r in c.rollouts
-    }
     rows = summarise(outcomes)
     tasks, demos_list = list(preset.tasks), sorted({c.key.demos for c in cells if c.key.demos is not None})
     md = [
@@ -241,7 +166,10 @@ def write_report(
     md += [
         "## Does retrieval help here?",
         "",
-        *(_verdict(outcomes, demos_list, main_methods, starts) or ["- not enough cells yet"]),
+        *(
+            _verdict({c.cell_id: c.by_start() for c in cells}, demos_list, main_methods)
+            or ["- not enough cells yet"]
+        ),
         "",
     ]
     if demos_list:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 Z95 = 1.959963984540054
@@ -223,3 +223,128 @@ def format_table(rows: Sequence[Summary]) -> str:
             f"{100 * s.mean:5.1f} ± {100 * s.std:4.1f} (min {100 * s.min:.0f}, max {100 * s.max:.0f})"
         )
     return "\n".join(lines)
+
+
+CellId = tuple[str, int | None, str, int]
+"""(method, demos, task, training seed): one evaluated cell."""
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """One method against another on the (task, training seed) cells both have, at one demo count.
+
+    Attributes:
+        ours, theirs: the two methods; ``demos`` their demo count.
+        cells: the (task, training seed) pairs both have, sorted.
+        ours_successes, ours_rollouts, theirs_successes, theirs_rollouts: pooled over ``cells``.
+        diff_low, diff_high: Newcombe's 95% interval on ``ours`` rate minus ``theirs``.
+        per_seed: the per-training-seed difference of rates (the pooled interval leaves training noise
+            out; this spread holds it).
+        pairs: rollouts both ran from one start (same task, seed and environment seed).
+        only_ours, only_theirs: paired starts where that method alone succeeded.
+        p_paired: exact McNemar p-value of the paired starts (1.0 without pairs).
+    """
+
+    ours: str
+    theirs: str
+    demos: int | None
+    cells: tuple[tuple[str, int], ...]
+    ours_successes: int
+    ours_rollouts: int
+    theirs_successes: int
+    theirs_rollouts: int
+    diff_low: float
+    diff_high: float
+    per_seed: Spread
+    pairs: int
+    only_ours: int
+    only_theirs: int
+    p_paired: float
+
+    @property
+    def diff(self) -> float:
+        return self.ours_successes / self.ours_rollouts - self.theirs_successes / self.theirs_rollouts
+
+    @property
+    def verdict(self) -> str:
+        """ "better"/"worse" only where the difference's interval excludes 0."""
+        if self.diff_low <= 0 <= self.diff_high:
+            return "no clear difference"
+        return "better" if self.diff > 0 else "worse"
+
+
+def compare(
+    by_start: Mapping[CellId, Mapping[int, bool]], ours: str, theirs: str, demos: int | None
+) -> Comparison | None:
+    """``ours`` against ``theirs`` from every rollout (cell -> environment seed -> success).
+
+    Only the (task, training seed) cells both methods have count, so a method with more finished seeds is
+    not compared on cells the other lacks. ``None`` if they share no cell.
+    """
+
+    def tasks_seeds(method: str) -> set[tuple[str, int]]:
+        return {(t, s) for (m, d, t, s) in by_start if m == method and d == demos}
+
+    common = tuple(sorted(tasks_seeds(ours) & tasks_seeds(theirs)))
+    if not common:
+        return None
+
+    def pooled(method: str, seed: int | None = None) -> tuple[int, int]:
+        runs = [by_start[(method, demos, t, s)] for t, s in common if seed is None or s == seed]
+        return sum(sum(r.values()) for r in runs), sum(len(r) for r in runs)
+
+    (ka, na), (kb, nb) = pooled(ours), pooled(theirs)
+    low, high = difference_interval(ka, na, kb, nb)
+    per_seed = []
+    for seed in sorted({s for _, s in common}):
+        (ka_s, na_s), (kb_s, nb_s) = pooled(ours, seed), pooled(theirs, seed)
+        per_seed.append(ka_s / na_s - kb_s / nb_s)
+    pairs = [
+        (ok, by_start[(theirs, demos, t, s)][env])
+        for t, s in common
+        for env, ok in by_start[(ours, demos, t, s)].items()
+        if env in by_start[(theirs, demos, t, s)]
+    ]
+    only_ours = sum(a and not b for a, b in pairs)
+    only_theirs = sum(b and not a for a, b in pairs)
+    return Comparison(
+        ours=ours,
+        theirs=theirs,
+        demos=demos,
+        cells=common,
+        ours_successes=ka,
+        ours_rollouts=na,
+        theirs_successes=kb,
+        theirs_rollouts=nb,
+        diff_low=low,
+        diff_high=high,
+        per_seed=spread(per_seed),
+        pairs=len(pairs),
+        only_ours=only_ours,
+        only_theirs=only_theirs,
+        p_paired=mcnemar_exact(only_ours, only_theirs),
+    )
+
+
+def format_comparison(c: Comparison) -> str:
+    """One line: pooled rates with Wilson intervals, the difference with its interval, per-seed spread,
+    the paired starts and the verdict."""
+    (la, ha) = wilson_interval(c.ours_successes, c.ours_rollouts)
+    (lb, hb) = wilson_interval(c.theirs_successes, c.theirs_rollouts)
+    ra, rb = c.ours_successes / c.ours_rollouts, c.theirs_successes / c.theirs_rollouts
+    seeds = sorted({s for _, s in c.cells})
+    text = (
+        f"{c.ours} vs {c.theirs} ({len(c.cells)} task×seed cells, seeds {','.join(map(str, seeds))}): "
+        f"{100 * ra:.1f}% [{100 * la:.0f}–{100 * ha:.0f}] vs {100 * rb:.1f}% [{100 * lb:.0f}–{100 * hb:.0f}] "
+        f"({100 * c.diff:+.1f} points [{100 * c.diff_low:+.1f}, {100 * c.diff_high:+.1f}]"
+    )
+    if c.per_seed.n > 1:
+        text += f"; per-seed difference {100 * c.per_seed.mean:+.1f} ± {100 * c.per_seed.std:.1f}"
+    if c.pairs:
+        pv = "p < 0.001" if c.p_paired < 0.001 else f"p = {c.p_paired:.3f}"
+        text += (
+            f"; from the same {c.pairs} starts {c.ours} alone succeeded on {c.only_ours}, {c.theirs} alone "
+            f"on {c.only_theirs} (exact McNemar {pv})"
+        )
+    word = c.verdict if c.verdict == "no clear difference" else f"{c.ours} {c.verdict}"
+    return f"{text}; {word})"
