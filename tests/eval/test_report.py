@@ -102,3 +102,22 @@ def test_modality_ablation_table_appears(tmp_path):
     assert f"- `raea-query-text`: {METHOD_NOTES['raea-query-text']}" in text  # the legend
     assert "raea-obs-video`" not in text  # only the methods present
     assert "## Ablation: observation" not in text  # raea and bc alone make no observation ablation
+
+
+def test_each_ablation_variant_is_compared_with_its_reference(tmp_path):
+    cells = [
+        _cell(m, "hammer-v3", 0, n, n=30)
+        for m, n in (
+            ("raea", 20),
+            ("bc", 21),
+            ("raea-obs-video", 10),
+            ("bc-obs-video", 22),
+            ("raea-no-proprio", 19),
+        )
+    ]
+    text = _report(tmp_path, cells)
+    obs = text.split("## Ablation: observation modalities")[1].split("## ")[0]
+    assert "- raea-obs-video vs raea (1 task×seed cells, seeds 0)" in obs and "raea-obs-video worse)" in obs
+    assert "- bc-obs-video vs bc (" in obs and "- bc vs" not in obs
+    status = text.split("## Ablation: status information")[1].split("## ")[0]
+    assert "- raea-no-proprio vs raea (" in status and status.count(" vs raea (") == 1

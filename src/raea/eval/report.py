@@ -93,6 +93,11 @@ def _videos(cells: Sequence[Any], work: Path, out: Path, per_method: int = 1) ->
     return kept
 
 
+def _reference(method: str) -> str:
+    """What an ablation variant is compared with: ``bc`` for the retrieval-off variants, else ``raea``."""
+    return "bc" if method == "bc" or method.startswith("bc-") else "raea"
+
+
 def _verdict(
     by_start: Mapping[CellId, Mapping[int, bool]], demos_list: Sequence[int], methods: Sequence[str]
 ) -> list[str]:
@@ -145,6 +150,7 @@ def write_report(
     """
     out.mkdir(parents=True, exist_ok=True)
     outcomes = [c.outcome() for c in cells]
+    by_start = {c.cell_id: c.by_start() for c in cells}
     rows = summarise(outcomes)
     tasks, demos_list = list(preset.tasks), sorted({c.key.demos for c in cells if c.key.demos is not None})
     md = [
@@ -189,6 +195,15 @@ def write_report(
                     f"- `{m}`: {(notes or {})[m]}" for m in methods if m in present and m in (notes or {})
                 ]
                 md += [*legend, ""] if legend else []
+                found = (
+                    compare(by_start, m, _reference(m), min(demos_list))
+                    for m in methods
+                    if m in present and m not in main_methods
+                )
+                vs = [f"- {format_comparison(c)}" for c in found if c is not None]
+                md += (
+                    ["Each variant against its reference, on the cells both have:", "", *vs, ""] if vs else []
+                )
     vids = _videos(cells, work, out)
     if vids:
         md += ["## Rollout videos", ""]
