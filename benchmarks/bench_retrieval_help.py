@@ -1,6 +1,6 @@
 """Why does (or doesn't) retrieval help on Meta-World? The measurements behind issue 5's answer.
 
-Four subcommands, all on held-out demonstrations of the evaluated tasks or their starts (collected with their
+Five subcommands; the first four on held-out demonstrations of the evaluated tasks or their starts (collected with their
 own seed base, disjoint from the training demos and far below the evaluation seeds; never evaluation rollouts):
 
 ``content``: what the retrieved fragments carry, without any training. For every frame of the held-out
@@ -28,6 +28,9 @@ finished) evaluation cells: does the error rank policies as rollouts do? Reads t
 ``val-rollouts``: rolls trained variant runs out from the same validation starts of each task
 (:func:`raea.eval.validation_seeds`) and tabulates successes with Wilson intervals.
 
+``starts``: how much of an evaluation rollout's outcome its start decides, from the paper run's finished
+cells (read after the fact; nothing is chosen on them).
+
     .venv/bin/python benchmarks/bench_retrieval_help.py content --work out/reproduce-metaworld-paper \\
         --val out/val --out benchmarks/results/retrieval_help_content.json
     .venv/bin/python benchmarks/bench_retrieval_help.py variants --work out/reproduce-metaworld-paper \\
@@ -37,6 +40,8 @@ finished) evaluation cells: does the error rank policies as rollouts do? Reads t
         --val out/val --out benchmarks/results/retrieval_help_paper_runs.json
     .venv/bin/python benchmarks/bench_retrieval_help.py val-rollouts --arms bc=out/retrieval-help/bc,raea=out/retrieval-help/raea \\
         --tasks assembly-v3,button-press-topdown-v3,hammer-v3 --out benchmarks/results/retrieval_help_val_rollouts_2000.json
+    .venv/bin/python benchmarks/bench_retrieval_help.py starts --work out/reproduce-metaworld-paper \\
+        --out benchmarks/results/retrieval_help_starts.json
 
 ``--val DIR`` holds one LeRobot dataset per task (``DIR/<task>``), e.g. made with
 ``raea collect metaworld --tasks hammer-v3 --episodes 10 --seed 2 --out out/val/hammer-v3 ...``.
@@ -368,6 +373,72 @@ def val_rollouts(args: argparse.Namespace) -> dict:
     return {"demos": args.demos, "seed": args.seed, "rollouts_per_task": args.rollouts, "arms": table}
 
 
+def starts(args: argparse.Namespace) -> dict:
+    """How much of a rollout's outcome its start decides: the paper run's finished cells, read, not chosen on.
+
+    Every method and training seed rolls out from the same evaluation starts of a task. For each (task,
+    start) this counts the successes of ``--methods`` over all finished training seeds, and sets the
+    histogram of those counts against the one expected if the starts of a task were alike (each
+    policy's success a coin with the task's pooled rate). Far more all-fail and all-succeed starts than
+    expected means the start decides much of the outcome, so a 30-start cell measures start luck too; the
+    paired comparison (:func:`raea.eval.compare`) removes it.
+    """
+    import math
+    from collections import defaultdict
+
+    from raea.eval import compare, load_cells
+
+    methods = args.methods.split(",")
+    cells = [c for c in load_cells(Path(args.work) / "eval") if c.key.method in methods]
+    out: dict[str, Any] = {}
+    for demos in sorted({c.key.demos for c in cells if c.key.demos is not None}):
+        at_demos = [c for c in cells if c.key.demos == demos]
+        tasks = sorted({c.key.task for c in at_demos})
+        # only training seeds every (method, task) has finished: a partial seed would skew the counts
+        seeds = sorted(
+            s
+            for s in {c.key.train_seed for c in at_demos}
+            if sum(c.key.train_seed == s for c in at_demos) == len(methods) * len(tasks)
+        )
+        mine = [c for c in at_demos if c.key.train_seed in seeds]
+        wins: dict[tuple[str, int], int] = defaultdict(int)
+        for c in mine:
+            for r in c.rollouts:
+                wins[(c.key.task, r.env_seed)] += r.success
+        k_max = len(methods) * len(seeds)
+        observed = Counter(wins.values())
+        expected = [0.0] * (k_max + 1)
+        for task in tasks:
+            counts = [v for (t, _), v in wins.items() if t == task]
+            rate = sum(counts) / (k_max * len(counts))
+            for k in range(k_max + 1):
+                expected[k] += len(counts) * math.comb(k_max, k) * rate**k * (1 - rate) ** (k_max - k)
+        by_start = {c.cell_id: c.by_start() for c in mine}
+        paired = {}
+        if len(methods) == 2:
+            for seed in seeds:
+                seed_cells = {k: v for k, v in by_start.items() if k[3] == seed}
+                cmp = compare(seed_cells, methods[0], methods[1], demos)
+                if cmp is not None:
+                    paired[str(seed)] = {
+                        "only_" + methods[0]: cmp.only_ours,
+                        "only_" + methods[1]: cmp.only_theirs,
+                    }
+        out[str(demos)] = {
+            "seeds": seeds,
+            "tasks": tasks,
+            "policies_per_start": k_max,
+            "starts": len(wins),
+            "observed": [observed.get(k, 0) for k in range(k_max + 1)],
+            "expected_if_starts_alike": [round(e, 1) for e in expected],
+            "paired_per_seed": paired,
+        }
+        print(f"{demos} demos, {len(wins)} starts x {k_max} policies; successes per start:", flush=True)
+        print(f"  observed {out[str(demos)]['observed']}", flush=True)
+        print(f"  expected {out[str(demos)]['expected_if_starts_alike']}", flush=True)
+    return {"methods": methods, "by_demos": out}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -411,6 +482,10 @@ def main() -> None:
         "none of their episodes started at the validation starts",
     )
     vr.add_argument("--out", required=True)
+    st = sub.add_parser("starts")
+    st.add_argument("--work", required=True, help="the reproduce work folder whose eval/ cells are read")
+    st.add_argument("--methods", default="raea,bc")
+    st.add_argument("--out", required=True)
     args = ap.parse_args()
     t0 = time.time()
     load = os.getloadavg()
@@ -419,6 +494,7 @@ def main() -> None:
         "variants": variants,
         "paper-runs": paper_runs,
         "val-rollouts": val_rollouts,
+        "starts": starts,
     }
     result = commands[args.cmd](args)
     report = {
