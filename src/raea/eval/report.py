@@ -172,10 +172,7 @@ def write_report(
     md += [
         "## Does retrieval help here?",
         "",
-        *(
-            _verdict({c.cell_id: c.by_start() for c in cells}, demos_list, main_methods)
-            or ["- not enough cells yet"]
-        ),
+        *(_verdict(by_start, demos_list, main_methods) or ["- not enough cells yet"]),
         "",
     ]
     if demos_list:
