@@ -104,7 +104,7 @@ def test_modality_ablation_table_appears(tmp_path):
     assert "## Ablation: observation" not in text  # raea and bc alone make no observation ablation
 
 
-def test_each_ablation_variant_is_compared_with_its_reference(tmp_path):
+def test_each_ablation_variant_is_compared_with_its_references(tmp_path):
     cells = [
         _cell(m, "hammer-v3", 0, n, n=30)
         for m, n in (
@@ -119,5 +119,6 @@ def test_each_ablation_variant_is_compared_with_its_reference(tmp_path):
     obs = text.split("## Ablation: observation modalities")[1].split("## ")[0]
     assert "- raea-obs-video vs raea (1 task×seed cells, seeds 0)" in obs and "raea-obs-video worse)" in obs
     assert "- bc-obs-video vs bc (" in obs and "- bc vs" not in obs
+    assert "- raea-obs-video vs bc-obs-video (" in obs  # with and without retrieval, same observation
     status = text.split("## Ablation: status information")[1].split("## ")[0]
     assert "- raea-no-proprio vs raea (" in status and status.count(" vs raea (") == 1

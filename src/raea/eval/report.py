@@ -93,9 +93,13 @@ def _videos(cells: Sequence[Any], work: Path, out: Path, per_method: int = 1) ->
     return kept
 
 
-def _reference(method: str) -> str:
-    """What an ablation variant is compared with: ``bc`` for the retrieval-off variants, else ``raea``."""
-    return "bc" if method == "bc" or method.startswith("bc-") else "raea"
+def _references(method: str) -> list[str]:
+    """What an ablation variant is compared with: ``bc`` for the retrieval-off variants, else ``raea``;
+    an observation variant with retrieval also with the same observation without it (``raea-obs-X`` with
+    ``bc-obs-X``: does retrieval help once the policy sees more?)."""
+    if method.startswith("bc-"):
+        return ["bc"]
+    return ["raea", "bc-" + method.removeprefix("raea-")] if method.startswith("raea-obs-") else ["raea"]
 
 
 def _verdict(
@@ -193,13 +197,16 @@ def write_report(
                 ]
                 md += [*legend, ""] if legend else []
                 found = (
-                    compare(by_start, m, _reference(m), min(demos_list))
+                    compare(by_start, m, ref, min(demos_list))
                     for m in methods
                     if m in present and m not in main_methods
+                    for ref in _references(m)
                 )
                 vs = [f"- {format_comparison(c)}" for c in found if c is not None]
                 md += (
-                    ["Each variant against its reference, on the cells both have:", "", *vs, ""] if vs else []
+                    ["Each variant against its references, on the cells both have:", "", *vs, ""]
+                    if vs
+                    else []
                 )
     vids = _videos(cells, work, out)
     if vids:
