@@ -122,3 +122,16 @@ def test_each_ablation_variant_is_compared_with_its_references(tmp_path):
     assert "- raea-obs-video vs bc-obs-video (" in obs  # with and without retrieval, same observation
     status = text.split("## Ablation: status information")[1].split("## ")[0]
     assert "- raea-no-proprio vs raea (" in status and status.count(" vs raea (") == 1
+
+
+def test_ablation_table_uses_the_training_seeds_the_variants_have(tmp_path):
+    # raea has seeds 0 and 1 (3/10 and 9/10); the variant only seed 0: its table must show raea's seed 0
+    cells = [_cell("raea", "hammer-v3", 0, 3), _cell("raea", "hammer-v3", 1, 9)]
+    cells.append(_cell("raea-no-proprio", "hammer-v3", 0, 5))
+    text = _report(tmp_path, cells)
+    status = text.split("## Ablation: status information")[1].split("## ")[0]
+    assert "Training seed 0." in status
+    row = next(line for line in status.splitlines() if line.startswith("| raea |"))
+    assert "30.0 [" in row and "60.0" not in row
+    main = next(line for line in text.split("## Ablation")[0].splitlines() if line.startswith("| raea |"))
+    assert "60.0 ± 42.4 [" in main  # the main table keeps both seeds

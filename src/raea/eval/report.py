@@ -183,7 +183,17 @@ def write_report(
         for name, methods in ablations.items():
             present = {r.method for r in rows if r.demos == min(demos_list)} & set(methods)
             if present - set(main_methods):  # an ablation table needs an ablation method, not just main ones
-                table = _table(rows, methods, tasks, min(demos_list))
+                # the main methods' rows over the training seeds the variants have, so a partial run's
+                # table compares like with like (as the comparisons below do)
+                seeds = {
+                    c.key.train_seed
+                    for c in cells
+                    if c.key.method in present - set(main_methods) and c.key.demos == min(demos_list)
+                }
+                table = _table(
+                    summarise(o for o in outcomes if o.train_seed in seeds), methods, tasks, min(demos_list)
+                )
+                seed_note = ", ".join(map(str, sorted(seeds)))
                 title = {
                     "status": "status information (paper Table 3)",
                     "modality": "query and instruction modalities (paper Table 2, the modalities Meta-World "
@@ -191,7 +201,14 @@ def write_report(
                     "observation": "observation modalities, with and without retrieval (paper Table 2's "
                     "observation rows)",
                 }
-                md += [f"## Ablation: {title.get(name, name)}, {min(demos_list)} demos", "", table, ""]
+                md += [
+                    f"## Ablation: {title.get(name, name)}, {min(demos_list)} demos",
+                    "",
+                    f"Training seed{'s' if len(seeds) > 1 else ''} {seed_note}.",
+                    "",
+                    table,
+                    "",
+                ]
                 legend = [
                     f"- `{m}`: {(notes or {})[m]}" for m in methods if m in present and m in (notes or {})
                 ]
