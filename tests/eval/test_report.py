@@ -102,6 +102,9 @@ def test_modality_ablation_table_appears(tmp_path):
     assert f"- `raea-query-text`: {METHOD_NOTES['raea-query-text']}" in text  # the legend
     assert "raea-obs-video`" not in text  # only the methods present
     assert "## Ablation: observation" not in text  # raea and bc alone make no observation ablation
+    assert "![Ablation: modality](ablation_modality_10demos.png)" in text  # its bar chart, linked
+    assert (tmp_path / "report" / "ablation_modality_10demos.png").stat().st_size > 0
+    assert not (tmp_path / "report" / "ablation_observation_10demos.png").exists()
 
 
 def test_each_ablation_variant_is_compared_with_its_references(tmp_path):

@@ -39,7 +39,12 @@ def _table(rows: Sequence[Summary], methods: Sequence[str], tasks: Sequence[str]
 
 
 def _bar_chart(
-    rows: Sequence[Summary], methods: Sequence[str], tasks: Sequence[str], demos: int, path: Path
+    rows: Sequence[Summary],
+    methods: Sequence[str],
+    tasks: Sequence[str],
+    demos: int,
+    path: Path,
+    title: str | None = None,
 ) -> bool:
     import matplotlib
 
@@ -66,8 +71,8 @@ def _bar_chart(
     ax.set_xticks(x, [c.replace("-v3", "") if c != ALL_TASKS_LABEL else "mean" for c in cols], fontsize=8)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
-    ax.set_title(f"Meta-World, {demos} demonstrations (95% Wilson intervals)", fontsize=9)
-    ax.legend(fontsize=7, ncol=min(4, len(methods)))
+    ax.set_title(f"{title or f'Meta-World, {demos} demonstrations'} (95% Wilson intervals)", fontsize=9)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False)  # clear of the bars
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -180,20 +185,19 @@ def write_report(
         "",
     ]
     if demos_list:
+        n = min(demos_list)  # the ablations run at the smallest demo count
         for name, methods in ablations.items():
-            present = {r.method for r in rows if r.demos == min(demos_list)} & set(methods)
+            present = {r.method for r in rows if r.demos == n} & set(methods)
             if present - set(main_methods):  # an ablation table needs an ablation method, not just main ones
                 # the main methods' rows over the training seeds the variants have, so a partial run's
                 # table compares like with like (as the comparisons below do)
                 seeds = {
                     c.key.train_seed
                     for c in cells
-                    if c.key.method in present - set(main_methods) and c.key.demos == min(demos_list)
+                    if c.key.method in present - set(main_methods) and c.key.demos == n
                 }
-                table = _table(
-                    summarise(o for o in outcomes if o.train_seed in seeds), methods, tasks, min(demos_list)
-                )
-                seed_note = ", ".join(map(str, sorted(seeds)))
+                same_seeds = summarise(o for o in outcomes if o.train_seed in seeds)
+                seed_note = f"seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, sorted(seeds)))}"
                 title = {
                     "status": "status information (paper Table 3)",
                     "modality": "query and instruction modalities (paper Table 2, the modalities Meta-World "
@@ -202,19 +206,24 @@ def write_report(
                     "observation rows)",
                 }
                 md += [
-                    f"## Ablation: {title.get(name, name)}, {min(demos_list)} demos",
+                    f"## Ablation: {title.get(name, name)}, {n} demos",
                     "",
-                    f"Training seed{'s' if len(seeds) > 1 else ''} {seed_note}.",
+                    f"Training {seed_note}.",
                     "",
-                    table,
+                    _table(same_seeds, methods, tasks, n),
                     "",
                 ]
+                fig = out / f"ablation_{name}_{n}demos.png"
+                if _bar_chart(
+                    same_seeds, methods, tasks, n, fig, f"Ablation: {name}, {n} demos, {seed_note}"
+                ):
+                    md += [f"![Ablation: {name}]({fig.name})", ""]
                 legend = [
                     f"- `{m}`: {(notes or {})[m]}" for m in methods if m in present and m in (notes or {})
                 ]
                 md += [*legend, ""] if legend else []
                 found = (
-                    compare(by_start, m, ref, min(demos_list))
+                    compare(by_start, m, ref, n)
                     for m in methods
                     if m in present and m not in main_methods
                     for ref in _references(m)
