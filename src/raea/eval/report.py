@@ -98,6 +98,14 @@ def _videos(cells: Sequence[Any], work: Path, out: Path, per_method: int = 1) ->
     return kept
 
 
+_ABLATION_TITLES = {
+    "status": "status information (paper Table 3)",
+    "modality": "query and instruction modalities (paper Table 2, the modalities Meta-World gives)",
+    "observation": "observation modalities, with and without retrieval (paper Table 2's observation rows)",
+}
+"""The report's section title of each ablation table."""
+
+
 def _references(method: str) -> list[str]:
     """What an ablation variant is compared with: ``bc`` for the retrieval-off variants, else ``raea``;
     an observation variant with retrieval also with the same observation without it (``raea-obs-X`` with
@@ -198,15 +206,8 @@ def write_report(
                 }
                 same_seeds = summarise(o for o in outcomes if o.train_seed in seeds)
                 seed_note = f"seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, sorted(seeds)))}"
-                title = {
-                    "status": "status information (paper Table 3)",
-                    "modality": "query and instruction modalities (paper Table 2, the modalities Meta-World "
-                    "gives)",
-                    "observation": "observation modalities, with and without retrieval (paper Table 2's "
-                    "observation rows)",
-                }
                 md += [
-                    f"## Ablation: {title.get(name, name)}, {n} demos",
+                    f"## Ablation: {_ABLATION_TITLES.get(name, name)}, {n} demos",
                     "",
                     f"Training {seed_note}.",
                     "",
