@@ -45,8 +45,8 @@ def test_verdict_pairs_cells_by_task_and_seed(tmp_path):
 
 
 def test_verdict_judges_the_difference_interval_not_overlapping_rate_intervals(tmp_path):
-    # 23/30 vs 15/30: the Wilson intervals overlap ([59-88] and [33-67]) yet the difference's
-    # interval, [+2.3, +47.1], excludes 0. 16/30 vs 14/30 is no clear difference.
+    # 23/30 vs 15/30 from the same starts: the Wilson intervals overlap ([59-88] and [33-67]) yet the
+    # difference's paired interval, [+9.0, +41.9], excludes 0. 16/30 vs 14/30 is no clear difference.
     cells = [
         _cell("raea", "hammer-v3", 0, 23, n=30),
         _cell("bc", "hammer-v3", 0, 15, n=30),
@@ -56,8 +56,9 @@ def test_verdict_judges_the_difference_interval_not_overlapping_rate_intervals(t
     lines = _report(tmp_path, cells).splitlines()
     line10 = next(ln for ln in lines if ln.startswith("- 10 demos, raea vs bc"))
     line25 = next(ln for ln in lines if ln.startswith("- 25 demos, raea vs bc"))
-    assert "+26.7 points [+2.3, +47.1]" in line10 and line10.endswith("raea better)")
-    assert "+6.7 points [-17.6, +29.9]" in line25 and line25.endswith("no clear difference)")
+    assert "+26.7 points, paired 95% interval [+9.0, +41.9]" in line10 and line10.endswith("raea better)")
+    assert "+6.7 points, paired 95% interval [-4.0, +16.8]" in line25
+    assert line25.endswith("no clear difference)")
     # both ran from the same 30 starts; raea succeeded on starts 0-22, bc on 0-14: 8 discordant, all raea's
     assert (
         "from the same 30 starts raea alone succeeded on 8, bc alone on 0 (exact McNemar p = 0.008)" in line10

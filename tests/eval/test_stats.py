@@ -12,6 +12,7 @@ from raea.eval.stats import (
     format_comparison,
     format_table,
     mcnemar_exact,
+    paired_difference_interval,
     spread,
     summarise,
     wilson_interval,
@@ -126,6 +127,31 @@ def test_difference_interval_is_antisymmetric_and_rejects_impossible_counts():
         difference_interval(31, 30, 0, 30)
 
 
+def test_paired_difference_interval_matches_published_example():
+    # Cavo et al. (2012), complete response before and after consolidation therapy, as worked in
+    # Fagerland, Lydersen & Laake, "Statistical Analysis of Contingency Tables", ch. 8: the Newcombe
+    # square-and-add interval is -0.0621 (95% CI -0.1186 to -0.0046).
+    low, high = paired_difference_interval(59, 6, 16, 80)
+    assert low == pytest.approx(-0.1186, abs=5e-5)
+    assert high == pytest.approx(-0.0046, abs=5e-5)
+
+
+def test_paired_difference_interval_against_the_unpaired_one():
+    # uncorrelated outcomes (phi = 0 after the correction): the same interval as two independent samples
+    assert paired_difference_interval(10, 10, 10, 10) == pytest.approx(difference_interval(20, 40, 20, 40))
+    # outcomes that mostly agree, as when the start decides: the same rates, a much narrower interval
+    lo, hi = paired_difference_interval(90, 12, 4, 44)
+    ulo, uhi = difference_interval(102, 150, 94, 150)
+    assert ulo < lo < (12 - 4) / 150 < hi < uhi
+    assert hi - lo < 0.6 * (uhi - ulo)
+    # a against b is b against a, reflected
+    assert paired_difference_interval(90, 4, 12, 44) == pytest.approx((-hi, -lo))
+    assert paired_difference_interval(0, 0, 0, 5) == pytest.approx(difference_interval(0, 5, 0, 5))
+    for bad in [(-1, 0, 0, 1), (0, 0, 0, 0)]:
+        with pytest.raises(ValueError, match="paired"):
+            paired_difference_interval(*bad)
+
+
 def test_mcnemar_exact_known_answers():
     assert mcnemar_exact(1, 9) == pytest.approx(2 * (1 + 10) / 2**10)  # 0.021484375, as statsmodels gives
     assert mcnemar_exact(9, 1) == mcnemar_exact(1, 9)
@@ -149,7 +175,25 @@ def test_compare_pairs_cells_and_starts_both_methods_have():
     assert (c.ours_successes, c.ours_rollouts, c.theirs_successes, c.theirs_rollouts) == (3, 4, 2, 5)
     assert (c.pairs, c.only_ours, c.only_theirs) == (4, 2, 0)
     assert c.p_paired == pytest.approx(0.5)
+    # start 9 has no pair, so the interval is the independent-samples one
+    assert not c.paired_interval
     assert (c.diff_low, c.diff_high) == pytest.approx(difference_interval(3, 4, 2, 5))
     assert c.verdict == "no clear difference"
     assert compare(by_start, "raea", "mlp", 10) is None
     assert "raea vs bc (1 task×seed cells, seeds 0)" in format_comparison(c)
+
+
+def test_compare_uses_the_paired_interval_when_every_start_is_paired():
+    # 150 starts: both succeed on 90, raea alone on 13, bc alone on 3, neither on 44
+    outcomes = [(True, True)] * 90 + [(True, False)] * 13 + [(False, True)] * 3 + [(False, False)] * 44
+    by_start = {
+        ("raea", 10, "t", 0): {env: a for env, (a, _) in enumerate(outcomes)},
+        ("bc", 10, "t", 0): {env: b for env, (_, b) in enumerate(outcomes)},
+    }
+    c = compare(by_start, "raea", "bc", 10)
+    assert c is not None and c.paired_interval and c.pairs == 150
+    assert (c.diff_low, c.diff_high) == pytest.approx(paired_difference_interval(90, 13, 3, 44))
+    # the unpaired interval would contain 0; the paired one does not, and McNemar agrees
+    assert difference_interval(103, 150, 93, 150)[0] < 0 < c.diff_low
+    assert c.verdict == "better" and c.p_paired < 0.05
+    assert "paired 95% interval" in format_comparison(c)

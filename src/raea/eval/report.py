@@ -121,10 +121,11 @@ def _verdict(
     """One line per (demos, baseline): RAEA against the baseline (:func:`raea.eval.stats.compare`).
 
     Only the (task, training seed) cells both have count, so a partial run stays honest. Each line gives the
-    pooled rates with Wilson intervals, their difference with Newcombe's 95% interval (the verdict: a
-    difference only where it excludes 0), the difference per training seed (the pooled interval leaves
-    training noise out) and, as every method rolls out from the same evaluation starts, an exact McNemar
-    test on the paired starts: only those where one succeeded and the other failed tell the two apart.
+    pooled rates with Wilson intervals, their difference with Newcombe's 95% interval (the paired form, as
+    every method rolls out from the same evaluation starts; the verdict: a difference only where it
+    excludes 0), the difference per training seed (the pooled interval leaves training noise out) and an
+    exact McNemar test on the paired starts: only those where one succeeded and the other failed tell
+    the two apart.
     """
     lines = []
     for n in demos_list:

@@ -3,8 +3,8 @@
 The paper reports mean success over runs; we add what a reader needs to judge it (DESIGN.md, evaluation
 protocol): the mean and spread (sample std, min, max) of the per-training-seed success rates, and a 95%
 Wilson score interval on the rollouts pooled over seeds; comparisons get Newcombe's 95% interval on the
-difference of two rates and, where two policies ran from the same starts, an exact McNemar test on the
-paired outcomes. Never a single lucky seed.
+difference of two rates (the paired form where two policies ran from the same starts) and an exact
+McNemar test on the paired outcomes. Never a single lucky seed.
 """
 
 from __future__ import annotations
@@ -70,6 +70,47 @@ def difference_interval(
     pa, pb = successes_a / n_a, successes_b / n_b
     d = pa - pb
     return d - math.hypot(pa - la, hb - pb), d + math.hypot(ha - pa, pb - lb)
+
+
+def paired_difference_interval(
+    both: int, only_a: int, only_b: int, neither: int, z: float = Z95
+) -> tuple[float, float]:
+    """95% interval for ``a - b`` when a and b ran from the same starts (a paired 2x2 table).
+
+    Newcombe's square-and-add interval for paired proportions (Newcombe 1998, "Improved confidence
+    intervals for the difference between binomial proportions based on paired data", method 10, with
+    the correction to the correlation that Altman et al., "Statistics with Confidence", use). It is the
+    independent-samples interval of :func:`difference_interval` less the covariance of the two rates:
+    where the start decides much of a rollout's outcome, as in Meta-World, the two rates rise and fall
+    together, and the unpaired interval is far too wide.
+
+    Args:
+        both, only_a, only_b, neither: the starts where both, a alone, b alone and neither succeeded.
+
+    Raises:
+        ValueError: on a negative count or no start at all.
+    """
+    counts = {"both": both, "only_a": only_a, "only_b": only_b, "neither": neither}
+    if min(counts.values()) < 0:
+        raise ValueError(f"paired counts must be >= 0, got {counts}")
+    n = both + only_a + only_b + neither
+    if n == 0:
+        raise ValueError("a paired interval needs at least one start, got none")
+    ka, kb = both + only_a, both + only_b
+    la, ha = wilson_interval(ka, n, z)
+    lb, hb = wilson_interval(kb, n, z)
+    pa, pb = ka / n, kb / n
+    margins = ka * (n - ka) * kb * (n - kb)
+    cross = both * neither - only_a * only_b
+    # the correlation of the two outcomes, shrunk towards 0 by n/2 when positive (a continuity correction)
+    if margins == 0 or 0 <= cross <= n / 2:
+        phi = 0.0
+    else:
+        phi = (cross - n / 2 if cross > 0 else cross) / math.sqrt(margins)
+    d = pa - pb
+    low = d - math.sqrt(max(0.0, (pa - la) ** 2 - 2 * phi * (pa - la) * (hb - pb) + (hb - pb) ** 2))
+    high = d + math.sqrt(max(0.0, (pb - lb) ** 2 - 2 * phi * (pb - lb) * (ha - pa) + (ha - pa) ** 2))
+    return max(-1.0, low), min(1.0, high)
 
 
 def mcnemar_exact(only_a: int, only_b: int) -> float:
@@ -237,7 +278,9 @@ class Comparison:
         ours, theirs: the two methods; ``demos`` their demo count.
         cells: the (task, training seed) pairs both have, sorted.
         ours_successes, ours_rollouts, theirs_successes, theirs_rollouts: pooled over ``cells``.
-        diff_low, diff_high: Newcombe's 95% interval on ``ours`` rate minus ``theirs``.
+        diff_low, diff_high: Newcombe's 95% interval on ``ours`` rate minus ``theirs``: the paired form
+            (:func:`paired_difference_interval`) when every rollout of both was paired
+            (``paired_interval``), else the independent-samples one (:func:`difference_interval`).
         per_seed: the per-training-seed difference of rates (the pooled interval leaves training noise
             out; this spread holds it).
         pairs: rollouts both ran from one start (same task, seed and environment seed).
@@ -260,6 +303,7 @@ class Comparison:
     only_ours: int
     only_theirs: int
     p_paired: float
+    paired_interval: bool
 
     @property
     def diff(self) -> float:
@@ -294,7 +338,6 @@ def compare(
         return sum(sum(r.values()) for r in runs), sum(len(r) for r in runs)
 
     (ka, na), (kb, nb) = pooled(ours), pooled(theirs)
-    low, high = difference_interval(ka, na, kb, nb)
     per_seed = []
     for seed in sorted({s for _, s in common}):
         (ka_s, na_s), (kb_s, nb_s) = pooled(ours, seed), pooled(theirs, seed)
@@ -307,6 +350,14 @@ def compare(
     ]
     only_ours = sum(a and not b for a, b in pairs)
     only_theirs = sum(b and not a for a, b in pairs)
+    paired_interval = len(pairs) == na == nb
+    if paired_interval:
+        both = sum(a and b for a, b in pairs)
+        low, high = paired_difference_interval(
+            both, only_ours, only_theirs, na - both - only_ours - only_theirs
+        )
+    else:
+        low, high = difference_interval(ka, na, kb, nb)
     return Comparison(
         ours=ours,
         theirs=theirs,
@@ -323,6 +374,7 @@ def compare(
         only_ours=only_ours,
         only_theirs=only_theirs,
         p_paired=mcnemar_exact(only_ours, only_theirs),
+        paired_interval=paired_interval,
     )
 
 
@@ -336,7 +388,8 @@ def format_comparison(c: Comparison) -> str:
     text = (
         f"{c.ours} vs {c.theirs} ({len(c.cells)} task×seed cells, seeds {','.join(map(str, seeds))}): "
         f"{100 * ra:.1f}% [{100 * la:.0f}–{100 * ha:.0f}] vs {100 * rb:.1f}% [{100 * lb:.0f}–{100 * hb:.0f}] "
-        f"({100 * c.diff:+.1f} points [{100 * c.diff_low:+.1f}, {100 * c.diff_high:+.1f}]"
+        f"({100 * c.diff:+.1f} points, {'paired ' if c.paired_interval else ''}95% interval "
+        f"[{100 * c.diff_low:+.1f}, {100 * c.diff_high:+.1f}]"
     )
     if c.per_seed.n > 1:
         text += f"; per-seed difference {100 * c.per_seed.mean:+.1f} ± {100 * c.per_seed.std:.1f}"
