@@ -106,6 +106,7 @@ def test_modality_ablation_table_appears(tmp_path):
     assert "![Ablation: modality](ablation_modality_10demos.png)" in text  # its bar chart, linked
     assert (tmp_path / "report" / "ablation_modality_10demos.png").stat().st_size > 0
     assert not (tmp_path / "report" / "ablation_observation_10demos.png").exists()
+    assert "## Many comparisons" not in text  # one comparison needs no correction
 
 
 def test_each_ablation_variant_is_compared_with_its_references(tmp_path):
@@ -126,6 +127,11 @@ def test_each_ablation_variant_is_compared_with_its_references(tmp_path):
     assert "- raea-obs-video vs bc-obs-video (" in obs  # with and without retrieval, same observation
     status = text.split("## Ablation: status information")[1].split("## ")[0]
     assert "- raea-no-proprio vs raea (" in status and status.count(" vs raea (") == 1
+    # four comparisons: 0.05 / 4 = 0.0125. raea-obs-video lost 10 paired starts against raea (p = 0.002)
+    # and 12 against bc-obs-video (p < 0.001); the other two are level (p = 1)
+    many = text.split("## Many comparisons")[1].split("## ")[0]
+    assert "make 4 comparisons" in many and "p < 0.05 / 4 = 0.0125" in many
+    assert "raea-obs-video vs raea, raea-obs-video vs bc-obs-video pass it." in many
 
 
 def test_ablation_table_uses_the_training_seeds_the_variants_have(tmp_path):

@@ -16,7 +16,15 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from raea.eval.stats import ALL_TASKS_LABEL, CellId, Summary, compare, format_comparison, summarise
+from raea.eval.stats import (
+    ALL_TASKS_LABEL,
+    CellId,
+    Comparison,
+    Summary,
+    compare,
+    format_comparison,
+    summarise,
+)
 
 
 def _fmt(s: Summary | None) -> str:
@@ -136,6 +144,27 @@ def _verdict(
     return lines
 
 
+def _multiplicity(comparisons: Sequence[Comparison]) -> list[str]:
+    """A warning that many comparisons each at 95% find some difference by chance, and which ones pass a
+    Bonferroni correction of the paired (McNemar) test."""
+    k = len(comparisons)
+    if k < 2:
+        return []
+    threshold = 0.05 / k
+    passed = [f"{c.ours} vs {c.theirs}" for c in comparisons if c.p_paired < threshold]
+    return [
+        "## Many comparisons",
+        "",
+        f"The ablation sections make {k} comparisons. Even with no real effect, each 95% interval excludes 0 "
+        f"with probability 0.05, so about {k / 20:.1f} of them would by chance. A Bonferroni correction "
+        f"asks p < 0.05 / {k} = {threshold:.4f} of the exact McNemar test: "
+        + (
+            f"{', '.join(passed)} pass{'es' if len(passed) == 1 else ''} it." if passed else "none passes it."
+        ),
+        "",
+    ]
+
+
 def _progress(progress: Mapping[str, Sequence[str]] | None) -> list[str]:
     if not progress:
         return []
@@ -193,6 +222,7 @@ def write_report(
         *(_verdict(by_start, demos_list, main_methods) or ["- not enough cells yet"]),
         "",
     ]
+    ablation_comparisons: list[Comparison] = []
     if demos_list:
         n = min(demos_list)  # the ablations run at the smallest demo count
         for name, methods in ablations.items():
@@ -230,12 +260,15 @@ def write_report(
                     if m in present and m not in main_methods
                     for ref in _references(m)
                 )
-                vs = [f"- {format_comparison(c)}" for c in found if c is not None]
+                done = [c for c in found if c is not None]
+                ablation_comparisons += done
+                vs = [f"- {format_comparison(c)}" for c in done]
                 md += (
                     ["Each variant against its references, on the cells both have:", "", *vs, ""]
                     if vs
                     else []
                 )
+    md += _multiplicity(ablation_comparisons)
     vids = _videos(cells, work, out)
     if vids:
         md += ["## Rollout videos", ""]
