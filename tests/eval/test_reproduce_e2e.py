@@ -12,7 +12,7 @@ import pytest
 
 from raea.cli import main
 from raea.eval.cells import load_cells
-from raea.eval.reproduce import DONE_MARKER, PRESETS, ReproduceConfig, bank_tasks
+from raea.eval.reproduce import DONE_MARKER, PRESETS, ReproduceConfig, bank_tasks, plan, recorded_cells
 
 
 @pytest.fixture(scope="module")
@@ -36,6 +36,81 @@ def test_end_to_end_writes_a_report_with_both_methods(smoke):
     assert (report / "metaworld_2demos.png").stat().st_size > 1000
     manifest = json.loads((work / "bank" / "manifest.json").read_text())
     assert "drawer-open-v3" not in manifest["tasks"]
+    # the run's record, kept with the report: one cell per run
+    assert sorted(p.name for p in (report / "cells").rglob("*.json")) == [
+        "bc__demos-2__seed-0.json",
+        "raea__demos-2__seed-0.json",
+    ]
+
+
+def test_a_lost_work_folder_is_not_redone_when_the_record_has_its_cells(smoke, tmp_path, capsys):
+    """A new machine without the (uncommitted) work folder: the committed record stands in for it."""
+    import shutil
+
+    _, report, args = smoke
+    kept = tmp_path / "report"
+    shutil.copytree(report, kept)
+    lost = tmp_path / "work-lost"
+    new = [*args[: args.index("--work")], "--work", str(lost), "--report", str(kept)]
+    new += args[args.index("--report") + 2 :]
+    assert main(new) == 0
+    err = capsys.readouterr().err
+    assert "2 runs have their cell in the record" in err
+    assert "[reproduce] raea " not in err  # nothing collected, trained or evaluated
+    assert not (lost / "runs").exists()
+    text = (kept / "report.md").read_text()
+    assert "| raea |" in text and "| bc |" in text
+    assert main([*new, "--report-only"]) == 0
+    assert "report from 2 finished cells" in capsys.readouterr().err
+
+
+def test_the_record_counts_only_cells_of_the_same_protocol(smoke):
+    from dataclasses import replace
+
+    work, report, _ = smoke
+    p = PRESETS["smoke"]
+    jobs = [j for _, group in plan(p, work) for j in group]
+    assert {j.method for j in recorded_cells(p, report, jobs)} == {"raea", "bc"}
+    for other in (
+        replace(p, rollouts=3),
+        replace(p, max_steps=41),
+        replace(p, size=32),
+        replace(p, cameras="topview"),
+    ):
+        assert recorded_cells(other, report, jobs) == {}
+
+
+def test_runs_are_trained_evaluated_and_recorded_in_batches(tmp_path, monkeypatch):
+    from raea.eval import reproduce
+
+    calls: list[tuple[str, list[str]]] = []
+    monkeypatch.setattr(reproduce, "collect_stage", lambda *a: calls.append(("collect", [])))
+    monkeypatch.setattr(
+        reproduce, "train_group", lambda p, w, jobs, *a: calls.append(("train", [j.method for j in jobs]))
+    )
+
+    def evaluate(p, w, jobs, workers):
+        calls.append(("eval", [j.method for j in jobs]))
+        return []
+
+    monkeypatch.setattr(reproduce, "eval_group", evaluate)
+    monkeypatch.setattr(reproduce, "record_cells", lambda out, cells: calls.append(("record", [])))
+    report = tmp_path / "report.md"
+    report.write_text("report")
+    import raea.eval.report
+
+    monkeypatch.setattr(raea.eval.report, "write_report", lambda *a, **k: report)
+    cfg = ReproduceConfig(preset="smoke", work=tmp_path / "w", report=tmp_path / "r", batch_runs=1)
+    assert reproduce.run(cfg) == 0
+    assert calls == [
+        ("collect", []),
+        ("train", ["raea"]),
+        ("eval", ["raea"]),
+        ("record", []),
+        ("train", ["bc"]),
+        ("eval", ["bc"]),
+        ("record", []),
+    ]
 
 
 def test_rerun_skips_finished_work(smoke, capsys):
@@ -79,6 +154,11 @@ def test_unknown_preset_and_method_are_refused():
         ReproduceConfig(preset="quik")
     with pytest.raises(ValueError, match="did you mean 'raea'"):
         ReproduceConfig(methods="rae")
+    with pytest.raises(ValueError, match="'ten'"):
+        ReproduceConfig(demos="10,ten")
+    with pytest.raises(ValueError, match="--batch-runs"):
+        ReproduceConfig(batch_runs=0)
+    assert ReproduceConfig(preset="paper", demos="10").resolved().demos == (10,)
 
 
 def test_paper_plan_is_seed_major_then_ablations(tmp_path):

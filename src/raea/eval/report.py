@@ -97,10 +97,11 @@ def _videos(cells: Sequence[Any], work: Path, out: Path, per_method: int = 1) ->
             if not r.video or counts.get(c.key.method, 0) >= per_method:
                 continue
             src = work / "eval" / r.video
-            if not src.exists():
-                continue
             name = f"{c.key.method}__{c.key.task}__demos{c.key.demos}__seed{c.key.train_seed}.mp4"
-            shutil.copyfile(src, out / "videos" / name)
+            if src.exists():
+                shutil.copyfile(src, out / "videos" / name)
+            elif not (out / "videos" / name).exists():  # a recorded cell whose work folder is gone
+                continue
             counts[c.key.method] = counts.get(c.key.method, 0) + 1
             kept.append((c.key.method, f"videos/{name}", r.success))
     return kept

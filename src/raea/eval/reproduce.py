@@ -10,6 +10,12 @@ midway still leaves a report of complete seeds. Every stage is resumable and ski
 and bank builds resume by themselves, a training run whose folder already holds a finished model is
 skipped, and finished evaluation cells are reused. A run cut off by the end of a session continues where it
 stopped when the same command is rerun.
+
+The work folder is large and not committed, so it can be lost (a new machine). The report folder therefore
+keeps the run's record: every finished cell, copied into ``<report>/cells/`` after each batch of runs is
+evaluated. A run whose cell is in the record (same protocol: rollouts, evaluation seeds, step limit, cameras,
+image size) is not trained or evaluated again, and ``--report-only`` reads the record when the work folder
+has no cell. Delete a cell from the record to redo its run.
 """
 
 from __future__ import annotations
@@ -21,9 +27,12 @@ import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import tyro
+
+if TYPE_CHECKING:
+    from raea.eval.cells import CellKey, CellResult
 
 METHODS: dict[str, tuple[str, ...]] = {
     # method label -> the CLI arguments that train it (after the demos/out/seed arguments)
@@ -176,16 +185,18 @@ PRESETS: dict[str, Preset] = {
         bank_tasks=(),
         bank_episodes=20,
         methods=MAIN_METHODS,
+        # trained in this order, two methods per batch: the observation pairs (with and without retrieval)
+        # first, as the comparison the first two seeds left most open
         ablations=(
+            "raea-obs-pointcloud",
+            "bc-obs-pointcloud",
+            "raea-obs-video",
+            "bc-obs-video",
             "raea-no-proprio",
             "raea-no-action-proprio",
             "raea-query-text",
             "raea-query-image",
             "raea-instr-text-audio",
-            "raea-obs-pointcloud",
-            "raea-obs-video",
-            "bc-obs-pointcloud",
-            "bc-obs-video",
         ),
         ablation_seeds=3,
     ),
@@ -206,10 +217,12 @@ class ReproduceConfig:
         preset: ``quick`` (one task, one seed, few rollouts), ``pilot`` (the five suite tasks, one seed),
             ``paper`` (the full protocol) or ``smoke`` (the test suite's tiny end-to-end run).
         work: folder for demos, the bank, runs and evaluation cells (large; not committed).
-        report: folder for the report (markdown, plots, a few small videos).
+        report: folder for the report (markdown, plots, a few small videos) and the run's record of
+            finished cells (``cells/``, small; committed with the report).
         steps: override the training steps of every method (smoke runs).
         rollouts: override rollouts per cell.
         seeds: override the training seeds, e.g. ``0,1,2``.
+        demos: override the target demo counts, e.g. ``10``.
         tasks: override the evaluated tasks (comma-separated).
         methods: override the methods (comma-separated; see ``METHODS``).
         workers: processes for collection and rollouts.
@@ -218,6 +231,8 @@ class ReproduceConfig:
             ``train_workers`` > 1; 1 when sharing the cores).
         train_workers: training runs at a time, each in its own process (2 workers x 1 thread fill a 2-core
             machine: one run at 1 thread leaves a core idle, one run at 2 threads gains little).
+        batch_runs: runs trained, then evaluated and recorded, together; an interruption loses at most
+            one batch (10 = two methods on the paper's 5 tasks, which keeps 2 training workers busy).
         report_only: run nothing; rewrite the report from the finished groups' evaluation cells in
             ``work`` (give the options of the run that made them), e.g. after a change to the report.
     """
@@ -229,12 +244,14 @@ class ReproduceConfig:
     steps: int | None = None
     rollouts: int | None = None
     seeds: str | None = None
+    demos: str | None = None
     tasks: str | None = None
     methods: str | None = None
     workers: int = 2
     skip_ablations: bool = False
     train_threads: int | None = None
     train_workers: int = 1
+    batch_runs: int = 10
     report_only: bool = False
 
     def __post_init__(self) -> None:
@@ -244,6 +261,11 @@ class ReproduceConfig:
             raise ValueError(f"unknown --preset {self.preset!r} (known: {', '.join(PRESETS)}){hint}")
         if self.train_workers < 1:
             raise ValueError(f"--train-workers must be >= 1, got {self.train_workers}")
+        if self.batch_runs < 1:
+            raise ValueError(f"--batch-runs must be >= 1, got {self.batch_runs}")
+        for n in _split(self.demos):
+            if not n.isdigit() or int(n) < 1:
+                raise ValueError(f"--demos takes positive integers, e.g. 10,25; got {n!r} in {self.demos!r}")
         for m in _split(self.methods):
             if m not in METHODS:
                 close = difflib.get_close_matches(m, list(METHODS), n=1)
@@ -259,6 +281,8 @@ class ReproduceConfig:
             p = replace(p, tasks=tuple(resolve_tasks(self.tasks)))
         if self.seeds:
             p = replace(p, train_seeds=tuple(int(s) for s in _split(self.seeds)))
+        if self.demos:
+            p = replace(p, demos=tuple(int(n) for n in _split(self.demos)))
         if self.methods:
             p = replace(p, methods=tuple(_split(self.methods)))
         if self.skip_ablations:
@@ -451,15 +475,21 @@ def eval_group(p: Preset, work: Path, jobs: Sequence[Job], workers: int) -> list
     return list(result.cells)
 
 
-def finished_cells(p: Preset, work: Path, jobs: Sequence[Job]) -> list:
+def _key(job: Job) -> CellKey:
+    from raea.eval.cells import CellKey
+
+    return CellKey("metaworld", job.task, job.demos, job.seed, job.method)
+
+
+def finished_cells(p: Preset, work: Path, jobs: Sequence[Job]) -> list[CellResult]:
     """The stored evaluation cells of ``jobs`` that this preset's evaluation would reuse as they are.
 
     A cell counts when its key is a job's, it came from that job's run folder, and it was evaluated with
     the preset's rollouts, evaluation seeds and step limit; any other stored cell is ignored.
     """
-    from raea.eval.cells import CellKey, load_cells
+    from raea.eval.cells import load_cells
 
-    wanted = {CellKey("metaworld", j.task, j.demos, j.seed, j.method): j.run.resolve() for j in jobs}
+    wanted = {_key(j): j.run.resolve() for j in jobs}
     return [
         c
         for c in load_cells(work / "eval")
@@ -468,25 +498,54 @@ def finished_cells(p: Preset, work: Path, jobs: Sequence[Job]) -> list:
     ]
 
 
+def record_cells(report_dir: Path, cells: Sequence[CellResult]) -> None:
+    """Copies finished cells into the run's record, ``<report_dir>/cells/`` (committed with the report)."""
+    from raea.eval.cells import save_cell
+
+    for cell in cells:
+        save_cell(report_dir, cell)
+
+
+def recorded_cells(p: Preset, report_dir: Path, jobs: Sequence[Job]) -> dict[Job, CellResult]:
+    """The record's cells of ``jobs`` (job -> cell) evaluated with this preset's protocol: its rollouts,
+    evaluation seeds, step limit, cameras and image size. The run folder that made a cell may be gone."""
+    from raea.eval.cells import load_cells
+
+    protocol = (p.rollouts, (0,), p.max_steps, tuple(_split(p.cameras)), p.size)
+    stored = {
+        c.key: c
+        for c in load_cells(report_dir)
+        if (c.params.rollouts, c.params.seeds, c.params.max_steps, c.params.cameras, c.params.image_size)
+        == protocol
+    }
+    return {j: stored[_key(j)] for j in jobs if _key(j) in stored}
+
+
+def _group_cells(p: Preset, work: Path, report_dir: Path, jobs: Sequence[Job]) -> list[CellResult]:
+    """The finished cells of ``jobs``: the work folder's, else the record's."""
+    found = finished_cells(p, work, jobs)
+    have = {c.key for c in found}
+    return found + list(recorded_cells(p, report_dir, [j for j in jobs if _key(j) not in have]).values())
+
+
 def _report_only(p: Preset, work: Path, report_dir: Path) -> int:
     """Rewrites the report the run wrote after its last finished group (every run of it has its cell)."""
     from raea.eval.report import write_report
 
-    if not (work / "eval").is_dir():
-        raise ValueError(
-            f"--report-only: no evaluation cells under {work / 'eval'}; run the reproduction first"
-        )
     groups = plan(p, work)
     cells, done, left = [], [], []
     for label, jobs in groups:
-        found = finished_cells(p, work, jobs)
+        found = _group_cells(p, work, report_dir, jobs)
         if len(found) == len(jobs):
             cells += found
             done.append(label)
         else:
             left.append(label)
     if not cells:
-        raise ValueError(f"--report-only: no group of this preset is finished in {work / 'eval'}")
+        raise ValueError(
+            f"--report-only: no group of this preset is finished in {work / 'eval'} "
+            f"or in the record {report_dir / 'cells'}; run the reproduction first"
+        )
     report = write_report(
         cells,
         p,
@@ -513,14 +572,32 @@ def run(cfg: ReproduceConfig) -> int:
     work.mkdir(parents=True, exist_ok=True)
     (work / "preset.json").write_text(json.dumps(asdict(p), indent=2))
     t0 = time.time()
-    collect_stage(p, work, cfg.workers)
     groups = plan(p, work)
+    # runs in the record are not redone, unless their run folder is here and finished (then re-evaluated,
+    # which reuses the work folder's cell, and recorded again)
+    recorded = recorded_cells(
+        p, cfg.report_dir, [j for _, jobs in groups for j in jobs if not (j.run / DONE_MARKER).exists()]
+    )
+    if recorded:
+        print(
+            f"[reproduce] {len(recorded)} runs have their cell in the record {cfg.report_dir / 'cells'}: "
+            "not trained or evaluated again",
+            file=sys.stderr,
+        )
+    if any(j not in recorded for _, jobs in groups for j in jobs):
+        collect_stage(p, work, cfg.workers)
     cells: list = []
     report = cfg.report_dir / "report.md"
     for i, (label, jobs) in enumerate(groups):
         print(f"\n[reproduce] group {i + 1}/{len(groups)}: {label} ({len(jobs)} runs)", file=sys.stderr)
-        train_group(p, work, jobs, cfg.train_threads, cfg.train_workers)
-        cells += eval_group(p, work, jobs, cfg.workers)
+        todo = [j for j in jobs if j not in recorded]
+        for start in range(0, len(todo), cfg.batch_runs):
+            batch = todo[start : start + cfg.batch_runs]
+            train_group(p, work, batch, cfg.train_threads, cfg.train_workers)
+            done = eval_group(p, work, batch, cfg.workers)
+            record_cells(cfg.report_dir, done)
+            cells += done
+        cells += [recorded[j] for j in jobs if j in recorded]
         progress = {
             "groups_done": [g for g, _ in groups[: i + 1]],
             "groups_left": [g for g, _ in groups[i + 1 :]],
