@@ -83,6 +83,8 @@ def test_partial_report_says_what_is_left(tmp_path):
     )
     assert "This report is partial: 1 of 2 groups" in text and "seed 1, 10 demos" in text
     assert "partial" not in _report(tmp_path, cells, {"groups_done": ["a"], "groups_left": []})
+    text = _report(tmp_path, cells, {"groups_done": [], "groups_left": ["b"], "partial": ["b, 2 of 10 runs"]})
+    assert "(done: none)" in text and "In progress: b, 2 of 10 runs, whose cells are in the tables" in text
 
 
 def test_observation_ablation_table_shows_each_modality_with_and_without_retrieval(tmp_path):

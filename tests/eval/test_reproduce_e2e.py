@@ -62,6 +62,11 @@ def test_a_lost_work_folder_is_not_redone_when_the_record_has_its_cells(smoke, t
     assert "| raea |" in text and "| bc |" in text
     assert main([*new, "--report-only"]) == 0
     assert "report from 2 finished cells" in capsys.readouterr().err
+    # without one of its cells the group is in progress: the report shows the cell it has, and says so
+    next((kept / "cells").rglob("bc__*.json")).unlink()
+    assert main([*new, "--report-only"]) == 0
+    text = (kept / "report.md").read_text()
+    assert "In progress: seed 0, 2 demos, 1 of 2 runs" in text and "| raea |" in text
 
 
 def test_the_record_counts_only_cells_of_the_same_protocol(smoke):
@@ -91,7 +96,7 @@ def test_runs_are_trained_evaluated_and_recorded_in_batches(tmp_path, monkeypatc
 
     def evaluate(p, w, jobs, workers):
         calls.append(("eval", [j.method for j in jobs]))
-        return []
+        return [f"cell of {j.method}" for j in jobs]
 
     monkeypatch.setattr(reproduce, "eval_group", evaluate)
     monkeypatch.setattr(reproduce, "record_cells", lambda out, cells: calls.append(("record", [])))
@@ -99,7 +104,13 @@ def test_runs_are_trained_evaluated_and_recorded_in_batches(tmp_path, monkeypatc
     report.write_text("report")
     import raea.eval.report
 
-    monkeypatch.setattr(raea.eval.report, "write_report", lambda *a, **k: report)
+    progress: list[dict] = []
+
+    def write(*a, **k):
+        progress.append(k["progress"])
+        return report
+
+    monkeypatch.setattr(raea.eval.report, "write_report", write)
     cfg = ReproduceConfig(preset="smoke", work=tmp_path / "w", report=tmp_path / "r", batch_runs=1)
     assert reproduce.run(cfg) == 0
     assert calls == [
@@ -110,6 +121,12 @@ def test_runs_are_trained_evaluated_and_recorded_in_batches(tmp_path, monkeypatc
         ("train", ["bc"]),
         ("eval", ["bc"]),
         ("record", []),
+    ]
+    # after the first batch the report shows the group in progress; after the last, the finished group
+    group = "seed 0, 2 demos"
+    assert progress == [
+        {"groups_done": [], "groups_left": [group], "partial": [f"{group}, 1 of 2 runs"]},
+        {"groups_done": [group], "groups_left": []},
     ]
 
 

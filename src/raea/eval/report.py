@@ -172,11 +172,14 @@ def _progress(progress: Mapping[str, Sequence[str]] | None) -> list[str]:
     done, left = list(progress.get("groups_done", ())), list(progress.get("groups_left", ()))
     if not left:
         return []
+    partial = "; ".join(progress.get("partial", ()))
     return [
         "## Progress",
         "",
         f"This report is partial: {len(done)} of {len(done) + len(left)} groups are finished "
-        f"(done: {'; '.join(done)}). Still to run: {'; '.join(left)}. Rerunning the same command continues.",
+        f"(done: {'; '.join(done) or 'none'}). Still to run: {'; '.join(left)}. "
+        + (f"In progress: {partial}, whose cells are in the tables below. " if partial else "")
+        + "Rerunning the same command continues.",
         "",
     ]
 

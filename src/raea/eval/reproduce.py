@@ -5,8 +5,8 @@ build the policy memory bank -> train RAEA and every baseline for each training 
 simulator -> write a report folder (markdown tables, bar charts, ablations, videos).
 
 Runs go in seed-major groups (every main method at training seed 0, then seed 1, ..., then the ablations);
-each group is trained, evaluated in one process pool, and the report is rewritten, so a long run cut off
-midway still leaves a report of complete seeds. Every stage is resumable and skips finished work: collection
+each group is trained and evaluated in batches of runs, and the report is rewritten after each batch, so a
+long run cut off midway still leaves a report of complete seeds (and of the group in progress, marked so). Every stage is resumable and skips finished work: collection
 and bank builds resume by themselves, a training run whose folder already holds a finished model is
 skipped, and finished evaluation cells are reused. A run cut off by the end of a session continues where it
 stopped when the same command is rerun.
@@ -233,8 +233,9 @@ class ReproduceConfig:
             machine: one run at 1 thread leaves a core idle, one run at 2 threads gains little).
         batch_runs: runs trained, then evaluated and recorded, together; an interruption loses at most
             one batch (10 = two methods on the paper's 5 tasks, which keeps 2 training workers busy).
-        report_only: run nothing; rewrite the report from the finished groups' evaluation cells in
-            ``work`` (give the options of the run that made them), e.g. after a change to the report.
+        report_only: run nothing; rewrite the report from the evaluation cells in ``work``, else in the
+            record (finished groups, and a group in progress as far as it got; give the options of the run
+            that made them), e.g. after a change to the report.
     """
 
     suite: Literal["metaworld"] = "metaworld"
@@ -529,21 +530,22 @@ def _group_cells(p: Preset, work: Path, report_dir: Path, jobs: Sequence[Job]) -
 
 
 def _report_only(p: Preset, work: Path, report_dir: Path) -> int:
-    """Rewrites the report the run wrote after its last finished group (every run of it has its cell)."""
+    """Rewrites the report as the run wrote it last: finished groups, and a group in progress as far as it got."""
     from raea.eval.report import write_report
 
     groups = plan(p, work)
-    cells, done, left = [], [], []
+    cells, done, left, partial = [], [], [], []
     for label, jobs in groups:
         found = _group_cells(p, work, report_dir, jobs)
+        cells += found
         if len(found) == len(jobs):
-            cells += found
             done.append(label)
         else:
             left.append(label)
+            partial += [f"{label}, {len(found)} of {len(jobs)} runs"] if found else []
     if not cells:
         raise ValueError(
-            f"--report-only: no group of this preset is finished in {work / 'eval'} "
+            f"--report-only: no group of this preset is finished or started in {work / 'eval'} "
             f"or in the record {report_dir / 'cells'}; run the reproduction first"
         )
     report = write_report(
@@ -554,7 +556,7 @@ def _report_only(p: Preset, work: Path, report_dir: Path) -> int:
         main_methods=p.methods,
         ablations=ABLATIONS,
         notes=METHOD_NOTES,
-        progress={"groups_done": done, "groups_left": left},
+        progress={"groups_done": done, "groups_left": left, "partial": partial},
     )
     print(report.read_text())
     print(f"[reproduce] report from {len(cells)} finished cells: {report}", file=sys.stderr)
@@ -586,23 +588,11 @@ def run(cfg: ReproduceConfig) -> int:
         )
     if any(j not in recorded for _, jobs in groups for j in jobs):
         collect_stage(p, work, cfg.workers)
-    cells: list = []
-    report = cfg.report_dir / "report.md"
-    for i, (label, jobs) in enumerate(groups):
-        print(f"\n[reproduce] group {i + 1}/{len(groups)}: {label} ({len(jobs)} runs)", file=sys.stderr)
-        todo = [j for j in jobs if j not in recorded]
-        for start in range(0, len(todo), cfg.batch_runs):
-            batch = todo[start : start + cfg.batch_runs]
-            train_group(p, work, batch, cfg.train_threads, cfg.train_workers)
-            done = eval_group(p, work, batch, cfg.workers)
-            record_cells(cfg.report_dir, done)
-            cells += done
-        cells += [recorded[j] for j in jobs if j in recorded]
-        progress = {
-            "groups_done": [g for g, _ in groups[: i + 1]],
-            "groups_left": [g for g, _ in groups[i + 1 :]],
-        }
-        report = write_report(
+    labels = [g for g, _ in groups]
+
+    def write(cells: list, finished: int, partial: str = "") -> Path:
+        progress = {"groups_done": labels[:finished], "groups_left": labels[finished:], "partial": [partial]}
+        return write_report(
             cells,
             p,
             work=work,
@@ -610,8 +600,25 @@ def run(cfg: ReproduceConfig) -> int:
             main_methods=p.methods,
             ablations=ABLATIONS,
             notes=METHOD_NOTES,
-            progress=progress,
+            progress=progress if partial else {k: v for k, v in progress.items() if k != "partial"},
         )
+
+    cells: list = []
+    report = cfg.report_dir / "report.md"
+    for i, (label, jobs) in enumerate(groups):
+        print(f"\n[reproduce] group {i + 1}/{len(groups)}: {label} ({len(jobs)} runs)", file=sys.stderr)
+        group = [recorded[j] for j in jobs if j in recorded]
+        todo = [j for j in jobs if j not in recorded]
+        for start in range(0, len(todo), cfg.batch_runs):
+            batch = todo[start : start + cfg.batch_runs]
+            train_group(p, work, batch, cfg.train_threads, cfg.train_workers)
+            done = eval_group(p, work, batch, cfg.workers)
+            record_cells(cfg.report_dir, done)
+            group += done
+            if len(group) < len(jobs):  # the report shows a group in progress as far as it has got
+                write(cells + group, i, f"{label}, {len(group)} of {len(jobs)} runs")
+        cells += group
+        report = write(cells, i + 1)
     print(report.read_text())
     print(f"[reproduce] finished in {(time.time() - t0) / 60:.1f} min; report: {report}", file=sys.stderr)
     return 0
