@@ -60,8 +60,8 @@ def test_spoken_and_written_instructions_share_one_space(
     np.testing.assert_allclose(np.linalg.norm(a, axis=1), 1.0, atol=1e-5)
     sims = a @ t.T
     # Greedy int8 Whisper hears the same speech differently on different CPUs: "push the button down from
-    # above" came back verbatim on one machine and as "push them up and down from above" (cosine 0.63) on an
-    # AMD EPYC one. Unrelated instructions sit near 0.3, so 0.55 still separates a heard instruction from a
+    # above" came back close enough for a cosine above 0.7 on one machine, and as "push them up and down from
+    # above" (cosine 0.63) on an AMD EPYC one. Unrelated instructions sit near 0.3, so 0.55 still separates a heard instruction from a
     # wrong one; the argmax below is the claim retrieval relies on.
     assert sims[0, 0] > 0.55 and sims[1, 1] > 0.55, sims
     assert sims[0, 0] > sims[0, 1] and sims[1, 1] > sims[1, 0], sims
