@@ -6,10 +6,10 @@ simulator -> write a report folder (markdown tables, bar charts, ablations, vide
 
 Runs go in seed-major groups (every main method at training seed 0, then seed 1, ..., then the ablations);
 each group is trained and evaluated in batches of runs, and the report is rewritten after each batch, so a
-long run cut off midway still leaves a report of complete seeds (and of the group in progress, marked so). Every stage is resumable and skips finished work: collection
-and bank builds resume by themselves, a training run whose folder already holds a finished model is
-skipped, and finished evaluation cells are reused. A run cut off by the end of a session continues where it
-stopped when the same command is rerun.
+long run cut off midway still leaves a report of complete seeds (and of the group in progress, marked
+so). Every stage is resumable and skips finished work: collection and bank builds resume by themselves, a
+training run whose folder already holds a finished model is skipped, and finished evaluation cells are
+reused. A run cut off by the end of a session continues where it stopped when the same command is rerun.
 
 The work folder is large and not committed, so it can be lost (a new machine). The report folder therefore
 keeps the run's record: every finished cell, copied into ``<report>/cells/`` after each batch of runs is
