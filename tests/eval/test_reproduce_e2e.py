@@ -41,6 +41,9 @@ def test_end_to_end_writes_a_report_with_both_methods(smoke):
         "bc__demos-2__seed-0.json",
         "raea__demos-2__seed-0.json",
     ]
+    # a record cell is a byte-for-byte copy of the work folder's, down to when the cell finished
+    for path in (report / "cells").rglob("*.json"):
+        assert path.read_bytes() == (work / "eval" / path.relative_to(report)).read_bytes()
 
 
 def test_a_lost_work_folder_is_not_redone_when_the_record_has_its_cells(smoke, tmp_path, capsys):

@@ -21,6 +21,7 @@ from collections import OrderedDict, defaultdict
 from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -426,7 +427,8 @@ def evaluate_runs(
         if len(pending[job.cell]) == expected:
             recs = tuple(sorted(pending.pop(job.cell), key=lambda r: (r.seed_index, r.rollout_index)))
             plan = owner[job.cell]
-            result = CellResult(job.cell, plan.params, recs, plan.run_dir)
+            # stamped here, so that every copy of the cell (the run's record) says when it finished
+            result = CellResult(job.cell, plan.params, recs, plan.run_dir, datetime.now(UTC).isoformat())
             save_cell(out, result)
             done[job.cell] = result
     return EvalRun(tuple(done[k] for k in order), len(jobs), reused)
