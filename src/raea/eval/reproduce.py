@@ -529,6 +529,11 @@ def _group_cells(p: Preset, work: Path, report_dir: Path, jobs: Sequence[Job]) -
     return found + list(recorded_cells(p, report_dir, [j for j in jobs if _key(j) not in have]).values())
 
 
+def _in_progress(label: str, finished: int, runs: int) -> str:
+    """How the report names a group in progress."""
+    return f"{label}, {finished} of {runs} runs"
+
+
 def _report_only(p: Preset, work: Path, report_dir: Path) -> int:
     """Rewrites the report as the run wrote it last: finished groups, and a group in progress as far as it got."""
     from raea.eval.report import write_report
@@ -542,7 +547,7 @@ def _report_only(p: Preset, work: Path, report_dir: Path) -> int:
             done.append(label)
         else:
             left.append(label)
-            partial += [f"{label}, {len(found)} of {len(jobs)} runs"] if found else []
+            partial += [_in_progress(label, len(found), len(jobs))] if found else []
     if not cells:
         raise ValueError(
             f"--report-only: no group of this preset is finished or started in {work / 'eval'} "
@@ -590,8 +595,10 @@ def run(cfg: ReproduceConfig) -> int:
         collect_stage(p, work, cfg.workers)
     labels = [g for g, _ in groups]
 
-    def write(cells: list, finished: int, partial: str = "") -> Path:
-        progress = {"groups_done": labels[:finished], "groups_left": labels[finished:], "partial": [partial]}
+    def write(cells: list, finished: int, partial: list[str] | None = None) -> Path:
+        progress = {"groups_done": labels[:finished], "groups_left": labels[finished:]}
+        if partial:
+            progress["partial"] = partial
         return write_report(
             cells,
             p,
@@ -600,7 +607,7 @@ def run(cfg: ReproduceConfig) -> int:
             main_methods=p.methods,
             ablations=ABLATIONS,
             notes=METHOD_NOTES,
-            progress=progress if partial else {k: v for k, v in progress.items() if k != "partial"},
+            progress=progress,
         )
 
     cells: list = []
@@ -616,7 +623,7 @@ def run(cfg: ReproduceConfig) -> int:
             record_cells(cfg.report_dir, done)
             group += done
             if len(group) < len(jobs):  # the report shows a group in progress as far as it has got
-                write(cells + group, i, f"{label}, {len(group)} of {len(jobs)} runs")
+                write(cells + group, i, [_in_progress(label, len(group), len(jobs))])
         cells += group
         report = write(cells, i + 1)
     print(report.read_text())
