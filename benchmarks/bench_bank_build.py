@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from raea.bank import BuildConfig, build_bank
-from raea.datasets.lerobot import LeRobotDataset
+from raea.datasets import LeRobotDataset
 from raea.encoders import load_encoders
 
 

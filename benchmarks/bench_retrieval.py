@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from raea.bank import BuildConfig, MemoryBank, Retriever, RetrieverConfig, build_bank
-from raea.datasets.lerobot import LeRobotDataset
+from raea.datasets import LeRobotDataset
 from raea.encoders import load_encoders
 from raea.schema import Episode
 

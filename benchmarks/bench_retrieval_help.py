@@ -65,9 +65,9 @@ CAMERAS = ["corner", "topview"]
 
 
 def _features(path: Path, encoder: Any) -> list:
-    from raea.datasets.lerobot import LeRobotDataset
+    from raea.datasets import LeRobotDataset
     from raea.encoders import default_cache_dir
-    from raea.train.data import cache_features
+    from raea.train.features import cache_features
 
     return cache_features(
         LeRobotDataset(path), encoder, CAMERAS, default_cache_dir() / "features", progress=False
@@ -91,7 +91,8 @@ def _err(
 def content(args: argparse.Namespace) -> dict:
     from raea.bank import MemoryBank, Retriever, RetrieverConfig
     from raea.encoders import load_encoders
-    from raea.train.data import demo_normalizer, query_inputs
+    from raea.policy.batch import query_inputs
+    from raea.train.features import demo_normalizer
 
     work = Path(args.work)
     pattern = args.bank or str(work / "bank")

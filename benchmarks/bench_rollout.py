@@ -26,8 +26,8 @@ from pathlib import Path
 
 from raea.baselines.mlp import MLPConfig, train_mlp
 from raea.baselines.vinn import build_vinn
-from raea.eval.policies import write_run_config
 from raea.eval.rollout import evaluate_policy
+from raea.run import write_run_config
 
 
 def _spread(values: list[float]) -> dict[str, float]:

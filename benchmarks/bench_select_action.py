@@ -110,7 +110,7 @@ def frames(cfg: Bench) -> list[dict[str, np.ndarray]]:
             {c: rng.integers(0, 256, (cfg.size, cfg.size, 3), dtype=np.uint8) for c in CAMERAS}
             for _ in range(50)
         ]
-    from raea.datasets.lerobot import LeRobotDataset
+    from raea.datasets import LeRobotDataset
 
     ep = LeRobotDataset(cfg.demos).load_episode(0, cameras=list(CAMERAS))
     return [{c: ep.images[c][t] for c in CAMERAS} for t in range(ep.length)]

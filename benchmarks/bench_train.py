@@ -28,7 +28,7 @@ import tyro
 
 from raea.policy.configuration_raea import RAEAConfig
 from raea.policy.modeling_raea import RAEAGenerator, param_count
-from raea.train.data import SyntheticCopyTask, tiny_config
+from raea.testing import SyntheticCopyTask, tiny_config
 from raea.train.trainer import TrainConfig, Trainer
 
 

@@ -12,11 +12,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from raea.errors import UserError
+
 MAX_DIM = 9
 """Action and proprio vectors are padded to this many dims (paper §3.3: "capped at nine")."""
 
 
-class SchemaError(ValueError):
+class SchemaError(UserError):
     """A value does not fit the schema; the message names the field and the value."""
 
 

@@ -148,7 +148,7 @@ def test_ann_index_chosen_above_threshold_and_updated_on_append(tmp_path):
 
 
 def test_build_config_validation():
-    with pytest.raises(ValueError, match="stride must be >= 1, got 0"):
+    with pytest.raises(BankError, match="stride must be >= 1, got 0"):
         BuildConfig(stride=0)
-    with pytest.raises(ValueError, match="cameras"):
+    with pytest.raises(BankError, match="cameras"):
         BuildConfig(cameras=())

@@ -18,6 +18,7 @@ from bank_synth import CAMS, EMB, SIZE, fake_encoder, make_episode
 
 from raea.bank import MemoryBank
 from raea.bank import commands as bank_commands
+from raea.cli import main
 from raea.datasets import LeRobotWriter
 
 PROG = "raea bank"
@@ -48,54 +49,62 @@ def datasets(tmp_path_factory) -> tuple[Path, Path]:
 
 @pytest.fixture
 def fake_loader(monkeypatch):
-    monkeypatch.setattr(bank_commands, "_load_encoders", lambda identity, dim, seed: fake_encoder())
+    monkeypatch.setattr(bank_commands, "_encoders", lambda identity, dim=0, seed=0: fake_encoder())
 
 
 def test_build_two_sources_info_verify_query(datasets, tmp_path, fake_loader, capsys):
     a, b = datasets
     bank = tmp_path / "bank"
-    argv = ["build", "--source", str(a), "--source", str(b), "--out", str(bank), "--stride", "4", "--quiet"]
-    assert bank_commands.cli(argv, prog=PROG) == 0
+    argv = [
+        "build",
+        "--source",
+        str(a),
+        "--source",
+        str(b),
+        "--out",
+        str(bank),
+        "--stride",
+        "4",
+        "--no-progress",
+    ]
+    assert main(["bank", *argv]) == 0
     m = MemoryBank.open(bank).manifest
     assert set(m["sources"]) == {"synth-a", "synth-b"} and m["counts"]["episodes"] == 6
     assert m["stride"] == 4 and m["cameras"] == list(CAMS)
     assert set(m["sources"]["synth-a"]["datasets"]) == {str(a.resolve())}  # fingerprint per dataset
-    assert bank_commands.cli(["verify", "--bank", str(bank), "--quiet"], prog=PROG) == 0
+    assert main(["bank", "verify", "--bank", str(bank), "--no-progress"]) == 0
     capsys.readouterr()
     q = ["query", "--bank", str(bank), "--text", "do the hammer-v3 task", "--k", "2", "--no-diversity"]
-    assert bank_commands.cli(q, prog=PROG) == 0
+    assert main(["bank", *q]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 3 and "task" in lines[0]  # header + one line per result (2 fragments hold the text)
     assert all("hammer-v3" in ln and "synth-b" in ln and "toy-arm" in ln for ln in lines[1:])
     assert float(lines[1].split()[1]) >= float(lines[2].split()[1])  # ranked by score
     excl = ["query", "--bank", str(bank), "--text", "do the hammer-v3 task", "--exclude-task", "hammer-v3"]
-    assert bank_commands.cli(excl, prog=PROG) == 0
+    assert main(["bank", *excl]) == 0
     assert "hammer-v3" not in capsys.readouterr().out  # the leakage guard
 
 
 def test_build_resumes_and_appends_without_duplicates(datasets, tmp_path, fake_loader):
     a, b = datasets
     bank = tmp_path / "bank"
-    assert bank_commands.cli(["build", "--source", str(a), "--out", str(bank), "--quiet"], prog=PROG) == 0
+    assert main(["bank", "build", "--source", str(a), "--out", str(bank), "--no-progress"]) == 0
     n_a = len(MemoryBank.open(bank))
-    assert bank_commands.cli(["build", "--source", str(a), "--out", str(bank), "--quiet"], prog=PROG) == 0
+    assert main(["bank", "build", "--source", str(a), "--out", str(bank), "--no-progress"]) == 0
     assert len(MemoryBank.open(bank)) == n_a  # rerun: nothing added
-    argv = ["build", "--source", str(a), "--source", str(b), "--out", str(bank), "--quiet"]
-    assert bank_commands.cli(argv, prog=PROG) == 0
+    argv = ["build", "--source", str(a), "--source", str(b), "--out", str(bank), "--no-progress"]
+    assert main(["bank", *argv]) == 0
     assert len(MemoryBank.open(bank)) == n_a + n_a // 2  # b's 2 episodes added; a's 4 not again
-    argv = ["build", "--source", str(b), "--out", str(bank), "--stride", "3", "--quiet"]
-    assert bank_commands.cli(argv, prog=PROG) == 1  # other fragment parameters: refused
+    argv = ["build", "--source", str(b), "--out", str(bank), "--stride", "3", "--no-progress"]
+    assert main(["bank", *argv]) == 2  # other fragment parameters: refused
 
 
 def test_user_errors_name_the_value(tmp_path, capsys):
-    assert (
-        bank_commands.cli(["build", "--source", str(tmp_path / "nope"), "--out", str(tmp_path / "b")], PROG)
-        == 2
-    )
+    assert main(["bank", "build", "--source", str(tmp_path / "nope"), "--out", str(tmp_path / "b")]) == 2
     assert "nope" in capsys.readouterr().err
-    assert bank_commands.cli(["query", "--bank", str(tmp_path)], prog=PROG) == 2
+    assert main(["bank", "query", "--bank", str(tmp_path)]) == 2
     assert "--text, --image or --audio" in capsys.readouterr().err
-    assert bank_commands.cli(["info", "--bank", str(tmp_path)], prog=PROG) == 1
+    assert main(["bank", "info", "--bank", str(tmp_path)]) == 2
     assert "not a memory bank" in capsys.readouterr().err
 
 
@@ -107,9 +116,9 @@ def test_real_encoders_end_to_end(datasets, tmp_path):
     raea = [sys.executable, "-m", "raea.cli", "bank"]
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
     run = lambda *args: subprocess.run([*raea, *args], capture_output=True, text=True, env=env, timeout=600)  # noqa: E731
-    r = run("build", "--source", str(a), "--source", str(b), "--out", str(bank), "--quiet")
+    r = run("build", "--source", str(a), "--source", str(b), "--out", str(bank), "--no-progress")
     assert r.returncode == 0, r.stderr
-    assert run("verify", "--bank", str(bank), "--quiet").returncode == 0
+    assert run("verify", "--bank", str(bank), "--no-progress").returncode == 0
     r = run("query", "--bank", str(bank), "--text", "do the hammer-v3 task", "--k", "2")
     assert r.returncode == 0 and "hammer-v3" in r.stdout.splitlines()[1], r.stdout + r.stderr
     from PIL import Image

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from bank_synth import fake_encoder, toy_source
 
-from raea.bank import BuildConfig, Filter, MemoryBank, Retriever, RetrieverConfig, build_bank
+from raea.bank import BankError, BuildConfig, Filter, MemoryBank, Retriever, RetrieverConfig, build_bank
 from raea.bank.retriever import drop_elements, select_diverse
 
 
@@ -50,10 +50,10 @@ def bank(tmp_path_factory):
 
 
 def test_identity_mismatch_refused(bank):
-    with pytest.raises(ValueError, match="encoder identity mismatch") as e:
+    with pytest.raises(BankError, match="encoder identity mismatch") as e:
         Retriever(bank, fake_encoder(text_version="v2"))
     assert "text:fake-hash:v2" in str(e.value) and "text:fake-hash:v1" in str(e.value)
-    with pytest.raises(ValueError, match="mismatch"):
+    with pytest.raises(BankError, match="mismatch"):
         Retriever(bank, fake_encoder(seed=1))  # other projection
 
 
@@ -140,9 +140,9 @@ def test_filters_never_leak_exhaustive(bank):
 
 
 def test_config_validation():
-    with pytest.raises(ValueError, match="query_dropout must be in \\[0, 1\\), got 1.5"):
+    with pytest.raises(BankError, match="query_dropout must be in \\[0, 1\\), got 1.5"):
         RetrieverConfig(query_dropout=1.5)
-    with pytest.raises(ValueError, match="k must be >= 1, got 0"):
+    with pytest.raises(BankError, match="k must be in 1..1024, got 0"):
         RetrieverConfig(k=0)
     with pytest.raises(TypeError, match="single string"):
         Filter(tasks="hammer-v3")  # type: ignore[arg-type]

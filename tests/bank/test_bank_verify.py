@@ -11,8 +11,8 @@ import pytest
 from bank_synth import fake_encoder, toy_source
 
 from raea.bank import BankError, BuildConfig, MemoryBank, build_bank, verify_bank
-from raea.bank.commands import cli
 from raea.bank.manifest import vectors_shape
+from raea.cli import main
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +37,7 @@ def flip_byte(path: Path, offset: int) -> None:
 
 def test_clean_bank_verifies(clean, capsys):
     assert verify_bank(clean, progress=False) == []
-    assert cli(["verify", "--bank", str(clean), "--quiet"], prog="raea bank") == 0
+    assert main(["bank", *["verify", "--bank", str(clean), "--no-progress"]]) == 0
     assert "OK" in capsys.readouterr().out
 
 
@@ -47,7 +47,7 @@ def test_corrupted_vector_file_is_caught(bank, capsys):
     problems = verify_bank(bank, progress=False)
     assert problems and all("vectors.npy" in p for p in problems)
     assert any("rows 0.." in p and "checksum" in p for p in problems)
-    assert cli(["verify", "--bank", str(bank), "--quiet"], prog="raea bank") == 1
+    assert main(["bank", *["verify", "--bank", str(bank), "--no-progress"]]) == 1
     assert "vectors.npy" in capsys.readouterr().out
 
 
@@ -100,9 +100,9 @@ def test_corrupted_manifest_is_caught(bank, how):
 
 
 def test_info_cli(clean, capsys):
-    assert cli(["info", "--bank", str(clean)], prog="raea bank") == 0
+    assert main(["bank", *["info", "--bank", str(clean)]]) == 0
     out = capsys.readouterr().out
     assert "hammer-v3" in out and "toy-arm" in out and "text:fake-hash:v1" in out
-    assert cli(["info", "--bank", str(clean / "nope")], prog="raea bank") == 1
+    assert main(["bank", "info", "--bank", str(clean / "nope")]) == 2
     assert "does not exist" in capsys.readouterr().err
     assert np.isfinite(MemoryBank.open(clean).vectors).all()

@@ -8,12 +8,18 @@ import pytest
 @pytest.fixture(scope="session")
 def tiny_demos(tmp_path_factory) -> Path:
     """Two scripted-expert episodes of drawer-open-v3, two cameras at 64², in a LeRobot v3.0 dataset."""
-    from raea.sim.collect import MetaWorldCollect, collect
+    from raea.sim.collect import CollectCmd, collect
 
     out = tmp_path_factory.mktemp("demos") / "drawer"
     collect(
-        MetaWorldCollect(
-            tasks="drawer-open-v3", out=out, episodes=2, cameras="corner,corner2", size=64, workers=1
+        CollectCmd(
+            "metaworld",
+            tasks="drawer-open-v3",
+            out=out,
+            episodes=2,
+            cameras="corner,corner2",
+            size=64,
+            workers=1,
         )
     )
     return out

@@ -5,7 +5,8 @@ import pytest
 from baseline_synth import CountingEncoder
 
 from raea.baselines.features import load_demo_features, select_episodes
-from raea.datasets.lerobot import LeRobotDataset
+from raea.datasets import LeRobotDataset
+from raea.errors import UserError
 
 
 def test_features_are_per_camera_encodings_and_cached(tiny_demos, cache):
@@ -41,11 +42,11 @@ def test_selection_and_errors(tiny_demos, cache):
     enc = CountingEncoder()
     one = load_demo_features(tiny_demos, demos_per_task=1, encoder=enc, cache_dir=cache, progress=False)
     assert one.episodes_per_task == {"drawer-open-v3": 1} and set(one.episode_index) == {0}
-    with pytest.raises(ValueError, match=r"only \{'drawer-open-v3': 2\}"):
+    with pytest.raises(UserError, match=r"only \{'drawer-open-v3': 2\}"):
         load_demo_features(tiny_demos, demos_per_task=3, encoder=enc, cache_dir=cache, progress=False)
-    with pytest.raises(ValueError, match="did you mean 'corner2'"):
+    with pytest.raises(UserError, match="Did you mean 'corner2'"):
         load_demo_features(tiny_demos, cameras=["cornr2"], encoder=enc, cache_dir=cache, progress=False)
-    with pytest.raises(ValueError, match="hammer-v3"):
+    with pytest.raises(UserError, match="hammer-v3"):
         load_demo_features(tiny_demos, tasks=["hammer-v3"], encoder=enc, cache_dir=cache, progress=False)
 
 

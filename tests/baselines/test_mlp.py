@@ -4,12 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from raea.baselines.commands import cli
 from raea.baselines.features import DemoFeatures
 from raea.baselines.mlp import MLPConfig, MLPPolicy, fit_mlp
-from raea.datasets.lerobot import LeRobotDataset
-from raea.eval.policies import load_policy
+from raea.cli import main
+from raea.datasets import LeRobotDataset
+from raea.errors import UserError
 from raea.eval.rollout import evaluate_policy
+from raea.run import RunError, load_policy
 
 
 def _synthetic(n=512, seed=0) -> tuple[DemoFeatures, np.ndarray]:
@@ -34,17 +35,18 @@ def test_fit_learns_a_known_map():
 
 
 def test_config_validation():
-    with pytest.raises(ValueError, match="steps must be >= 1, got 0"):
+    with pytest.raises(UserError, match="steps must be >= 1, got 0"):
         MLPConfig(steps=0)
-    with pytest.raises(ValueError, match="lr"):
+    with pytest.raises(UserError, match="lr"):
         MLPConfig(lr=-1.0)
 
 
 def test_train_load_act_and_roll_out(tiny_demos, tmp_path, cache, monkeypatch):
     monkeypatch.setenv("RAEA_CACHE", str(tmp_path / "raea-cache"))
     out = tmp_path / "mlp"
-    rc = cli(
+    rc = main(
         [
+            "baseline",
             "mlp",
             "--demos",
             str(tiny_demos),
@@ -58,7 +60,6 @@ def test_train_load_act_and_roll_out(tiny_demos, tmp_path, cache, monkeypatch):
             str(cache),
             "--no-progress",
         ],
-        "raea baseline",
     )
     assert rc == 0 and (out / "model.safetensors").is_file()
     p1, p2 = load_policy(out), MLPPolicy.from_pretrained(out)
@@ -82,14 +83,15 @@ def test_train_load_act_and_roll_out(tiny_demos, tmp_path, cache, monkeypatch):
         workers=1,
         max_steps=15,
         progress=False,
+        suite="metaworld",
     )
     assert res.cells[0].n == 1 and res.cells[0].key.method == "mlp" and res.cells[0].key.train_seed == 1
-    with pytest.raises(ValueError, match="policy_type is 'mlp', expected 'vinn'"):
+    with pytest.raises(RunError, match="policy_type is 'mlp', expected 'vinn'"):
         from raea.baselines.vinn import VINNPolicy
 
         VINNPolicy.from_pretrained(out)
 
 
 def test_cli_errors(tmp_path, capsys):
-    assert cli(["mlp", "--demos", str(tmp_path / "none"), "--out", str(tmp_path / "o")], "raea baseline") == 2
+    assert main(["baseline", "mlp", "--demos", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 2
     assert "none" in " ".join(capsys.readouterr().err.split())

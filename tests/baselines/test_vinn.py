@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 
 from raea.baselines.vinn import VINNConfig, VINNPolicy, build_vinn, knn_action
-from raea.datasets.lerobot import LeRobotDataset
-from raea.eval.policies import load_policy
+from raea.datasets import LeRobotDataset
+from raea.errors import UserError
 from raea.eval.rollout import evaluate_policy
+from raea.run import load_policy
 
 
 def test_knn_action_known_answer():
@@ -24,9 +25,9 @@ def test_knn_action_known_answer():
 
 
 def test_config_validation():
-    with pytest.raises(ValueError, match="k must be >= 1, got 0"):
+    with pytest.raises(UserError, match="k must be >= 1, got 0"):
         VINNConfig(k=0)
-    with pytest.raises(ValueError, match="temperature"):
+    with pytest.raises(UserError, match="temperature"):
         VINNConfig(temperature=0.0)
 
 

@@ -39,7 +39,7 @@ def test_info_prints_version_counts_tasks_cameras_features(
 def test_verify_ok_then_reports_each_kind_of_damage(
     ds_root: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    assert main(["data", "verify", str(ds_root), "--quiet"]) == 0
+    assert main(["data", "verify", str(ds_root), "--no-progress"]) == 0
     assert "OK" in capsys.readouterr().out
     video = ds_root / "videos/observation.images.topview/chunk-000/file-001.mp4"
     video.write_bytes(b"\0" * 100)
@@ -47,7 +47,7 @@ def test_verify_ok_then_reports_each_kind_of_damage(
     info["total_frames"] = 99
     (ds_root / "meta/info.json").write_text(json.dumps(info))
     (ds_root / "data/chunk-000/file-007.parquet").write_bytes(b"stray")
-    assert main(["data", "verify", str(ds_root), "--quiet"]) == 1
+    assert main(["data", "verify", str(ds_root), "--no-progress"]) == 1
     out = capsys.readouterr().out
     assert "episode 1:" in out and "file-001.mp4: cannot decode video" in out
     assert "total_frames is 99 but the metadata holds 11" in out
@@ -55,10 +55,9 @@ def test_verify_ok_then_reports_each_kind_of_damage(
 
 
 def test_errors_are_messages_not_tracebacks(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    with pytest.raises(SystemExit) as exc:  # tyro reports the config's validation error
-        main(["data", "info", str(tmp_path / "missing")])
-    assert exc.value.code == 2
-    assert "dataset folder not found" in capsys.readouterr().err
+    assert main(["data", "info", str(tmp_path / "missing")]) == 2
+    err = capsys.readouterr().err
+    assert "missing" in err and "does not exist" in err and "Traceback" not in err
     (tmp_path / "empty").mkdir()
-    assert main(["data", "verify", str(tmp_path / "empty"), "--quiet"]) == 1
+    assert main(["data", "verify", str(tmp_path / "empty"), "--no-progress"]) == 1
     assert "meta/info.json: file not found" in capsys.readouterr().out

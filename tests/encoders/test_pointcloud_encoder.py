@@ -71,6 +71,6 @@ def test_bad_clouds_and_configs_are_refused(pc_encoder: PointCloudEncoder) -> No
     with pytest.raises(EncoderError, match=r"\(10, 2\)"):
         pc_encoder.encode([np.zeros((10, 2), np.float32)])
     with pytest.raises(EncoderError, match="views"):
-        PointCloudConfig(views=("top", "bottom"))
+        PointCloudConfig(bounds=UNIT.bounds, views=("top", "bottom"))
     with pytest.raises(EncoderError, match="max > min"):
         PointCloudConfig(bounds=((0, 0, 0), (1, -1, 1)))

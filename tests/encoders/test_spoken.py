@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from raea.encoders import EncoderError
 from raea.encoders.spoken import InstructionEncoder
 
 
@@ -53,5 +54,5 @@ def test_each_instruction_is_spoken_once():
 
 
 def test_unknown_modality_is_named():
-    with pytest.raises(ValueError, match="'speech'"):
+    with pytest.raises(EncoderError, match="'speech'"):
         InstructionEncoder("speech", Lookup({}))

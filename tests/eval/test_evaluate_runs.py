@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-import json
-
 import pytest
-from eval_synth import make_run
+from eval_synth import make_bank, make_run, write_demos
 
 import raea.eval.rollout as rollout
+from raea.errors import UserError
 from raea.eval.cells import CellKey
-from raea.eval.policies import LeakageError, load_policy
+from raea.eval.leakage import LeakageError
 from raea.eval.rollout import POLICIES_PER_WORKER, RolloutJob, evaluate_policy, evaluate_runs
+from raea.run import load_policy
 
 TASK, OTHER = "drawer-open-v3", "button-press-topdown-v3"
 KW = dict(rollouts=2, seeds=[0], videos=0, max_steps=120, progress=False)
@@ -84,7 +84,9 @@ def test_worker_loads_policies_lazily_and_keeps_the_most_recent(
     order = [expert_run, expert_run, random_run, other, expert_run]
     try:
         for run in order:
-            job = RolloutJob(str(run), (), 64, None, key, 0, 0, 1_000_000_000, "Open the drawer.", None, None)
+            job = RolloutJob(
+                "metaworld", str(run), (), 64, None, key, 0, 0, 1_000_000_000, "Open the drawer.", None, None
+            )
             worker.run(job)
             assert len(worker.policies) <= POLICIES_PER_WORKER
     finally:
@@ -93,13 +95,8 @@ def test_worker_loads_policies_lazily_and_keeps_the_most_recent(
     assert loads == [str(expert_run), str(random_run), str(other), str(expert_run)]
 
 
-def test_one_leaky_run_stops_every_run_before_any_rollout(tmp_path, expert_run, monkeypatch):
-    import sys
-
-    monkeypatch.setitem(sys.modules, "raea.bank", None)  # read the manifest directly
-    bank = tmp_path / "bank"
-    bank.mkdir()
-    (bank / "manifest.json").write_text(json.dumps({"tasks": [TASK]}))
+def test_one_leaky_run_stops_every_run_before_any_rollout(tmp_path, expert_run):
+    bank = make_bank(tmp_path, [write_demos(tmp_path / "d", [(TASK, 5)])])
     leaky = make_run(tmp_path, "leaky", {"policy_type": "random", "bank_path": str(bank)})
     with pytest.raises(LeakageError, match=TASK):
         evaluate_runs([(expert_run, [TASK]), (leaky, [TASK])], out=tmp_path / "out", workers=1, **KW)
@@ -108,14 +105,14 @@ def test_one_leaky_run_stops_every_run_before_any_rollout(tmp_path, expert_run, 
 
 def test_bad_arguments_are_named(tmp_path, expert_run):
     twin = make_run(tmp_path, "twin", {"policy_type": "expert", "image_size": 64})
-    with pytest.raises(ValueError, match="both fill cell"):
+    with pytest.raises(UserError, match="both fill cell"):
         evaluate_runs([(expert_run, [TASK]), (twin, [TASK])], out=tmp_path / "o", workers=1, **KW)
-    with pytest.raises(ValueError, match="twice"):
+    with pytest.raises(UserError, match="twice"):
         evaluate_runs([(expert_run, [TASK, TASK])], out=tmp_path / "o", workers=1, **KW)
-    with pytest.raises(ValueError, match="some tasks for every run"):
+    with pytest.raises(UserError, match="some tasks for every run"):
         evaluate_runs([(expert_run, [TASK]), (twin, [])], out=tmp_path / "o", workers=1, **KW)
-    with pytest.raises(ValueError, match="some tasks"):
+    with pytest.raises(UserError, match="some tasks"):
         evaluate_runs([], out=tmp_path / "o", workers=1, **KW)
-    with pytest.raises(ValueError, match="'lazy'"):
+    with pytest.raises(UserError, match="'lazy'"):
         evaluate_runs([(expert_run, [TASK])], out=tmp_path / "o", workers=1, render="sometimes", **KW)
     assert not (tmp_path / "o").exists()

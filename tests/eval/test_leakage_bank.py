@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from eval_synth import make_run
 
-from raea.eval.policies import LeakageError, check_leakage, read_run_config
+from raea.eval.leakage import LeakageError, check_leakage
+from raea.run import read_run_config
 from raea.schema import EmbodimentSpec, Episode
 
 bank_mod = pytest.importorskip("raea.bank")

@@ -1,21 +1,13 @@
 """RUN-dir configs, load_policy dispatch, policy checksums and the leakage guard."""
 
-import json
-import sys
-
 import numpy as np
 import pytest
-from eval_synth import make_run
+from eval_synth import make_bank, make_run, write_demos
 
-from raea.eval.policies import (
-    ExpertPolicy,
-    LeakageError,
-    RandomPolicy,
-    check_leakage,
-    load_policy,
-    policy_checksum,
-    read_run_config,
-)
+from raea.eval.leakage import LeakageError, check_leakage
+from raea.eval.reference import ExpertPolicy, RandomPolicy
+from raea.run import RunError, load_policy, policy_checksum, read_run_config
+from raea.sim.base import SimError
 
 
 def test_read_run_config_defaults_and_method(tmp_path):
@@ -37,16 +29,16 @@ def test_read_run_config_defaults_and_method(tmp_path):
 
 def test_unknown_policy_type_suggests(tmp_path):
     run = make_run(tmp_path, "bad", {"policy_type": "expret"})
-    with pytest.raises(ValueError, match=r"'expret'.*did you mean 'expert'"):
+    with pytest.raises(RunError, match=r"'expret'.*Did you mean 'expert'"):
         read_run_config(run)
 
 
 def test_missing_run_and_bad_json(tmp_path):
-    with pytest.raises(FileNotFoundError, match="nope"):
+    with pytest.raises(RunError, match="nope"):
         read_run_config(tmp_path / "nope")
     (tmp_path / "j").mkdir()
     (tmp_path / "j" / "config.json").write_text("{")
-    with pytest.raises(ValueError, match="not valid JSON"):
+    with pytest.raises(RunError, match="not valid JSON"):
         read_run_config(tmp_path / "j")
 
 
@@ -65,7 +57,7 @@ def test_expert_policy_acts_on_state():
         obs = env.reset(seed=5)
         got = ExpertPolicy().select_action({**obs, "task": "drawer-open-v3"})
         np.testing.assert_array_equal(got, env.expert_action(obs))
-    with pytest.raises(ValueError, match="drawer-open-v3"):
+    with pytest.raises(SimError, match="drawer-open-v3"):
         ExpertPolicy().select_action({"task": "drawer-opn-v3", "state": obs["state"]})
 
 
@@ -82,69 +74,26 @@ def test_checksum_tracks_files_but_not_subfolders(tmp_path):
     assert len({c0, c1, policy_checksum(run)}) == 3
 
 
-def _fake_bank(root, tasks, episodes=()):
-    bank = root / "bank"
-    bank.mkdir()
-    (bank / "manifest.json").write_text(
-        json.dumps({"tasks": {t: 5 for t in tasks}, "episodes": list(episodes)})
-    )
-    return bank
-
-
-@pytest.fixture
-def no_bank_module(monkeypatch):
-    """Makes ``import raea.bank`` fail so that the guard reads manifest.json (the fallback path)."""
-    monkeypatch.setitem(sys.modules, "raea.bank", None)
-
-
-def test_leakage_guard_refuses_an_evaluated_task_in_the_bank(tmp_path, no_bank_module):
-    bank = _fake_bank(tmp_path, ["hammer-v3", "drawer-open-v3", "door-open-v3"])
+def test_leakage_guard_refuses_an_evaluated_task_in_the_bank(tmp_path):
+    demos = write_demos(tmp_path / "d", [("hammer-v3", 1), ("drawer-open-v3", 2), ("door-open-v3", 3)])
+    bank = make_bank(tmp_path, [demos])
     cfg = read_run_config(make_run(tmp_path, "p", {"policy_type": "random", "bank_path": str(bank)}))
     with pytest.raises(LeakageError, match=r"\['drawer-open-v3', 'hammer-v3'\]"):
         check_leakage(cfg, ["drawer-open-v3", "hammer-v3", "assembly-v3"], [1_000_000_000])
     check_leakage(cfg, ["assembly-v3"], [1_000_000_000])  # disjoint: allowed
 
 
-def test_leakage_guard_refuses_an_evaluated_episode_in_the_bank(tmp_path, no_bank_module):
-    bank = _fake_bank(tmp_path, ["door-open-v3"], episodes=["door-open-v3/000001", "assembly-v3/000003"])
-    cfg = read_run_config(make_run(tmp_path, "p", {"policy_type": "random", "bank_path": str(bank)}))
-    with pytest.raises(LeakageError, match="assembly-v3/000003"):
-        check_leakage(cfg, ["assembly-v3"], [1_000_000_000])
-
-
 def test_leakage_guard_needs_the_bank_to_exist(tmp_path):
     cfg = read_run_config(
         make_run(tmp_path, "p", {"policy_type": "random", "bank_path": str(tmp_path / "gone")})
     )
-    with pytest.raises(FileNotFoundError, match="gone"):
+    with pytest.raises(LeakageError, match="gone"):
         check_leakage(cfg, ["assembly-v3"], [1_000_000_000])
 
 
 def _drawer_demos(path, seeds):
     """A LeRobot dataset of tiny drawer-open-v3 episodes started at ``seeds``."""
-    from raea.datasets.lerobot import LeRobotWriter
-    from raea.schema import EmbodimentSpec, Episode
-
-    emb = EmbodimentSpec("sawyer-metaworld", ("dx", "dy", "dz", "g"), ("x", "y", "z", "o"))
-    rng = np.random.default_rng(0)
-    with LeRobotWriter(
-        path, embodiment=emb, fps=80.0, robot_type="sawyer", source="metaworld", cameras={"corner": (16, 16)}
-    ) as w:
-        for k, seed in enumerate(seeds):
-            w.add_episode(
-                Episode(
-                    "metaworld",
-                    emb,
-                    f"drawer-open-v3/{k:06d}",
-                    "drawer-open-v3",
-                    ["open it"],
-                    {"corner": rng.integers(0, 255, (3, 16, 16, 3), np.uint8)},
-                    np.zeros((3, 4), np.float32),
-                    np.zeros((3, 4), np.float32),
-                    seed=seed,
-                )
-            )
-    return path
+    return write_demos(path, [("drawer-open-v3", s) for s in seeds])
 
 
 def test_leakage_guard_refuses_demos_recorded_at_an_evaluation_seed(tmp_path):
@@ -156,19 +105,17 @@ def test_leakage_guard_refuses_demos_recorded_at_an_evaluation_seed(tmp_path):
     check_leakage(cfg, ["hammer-v3"], [1_000_000_001])  # same seed, other task: a different episode
 
 
-def test_validation_may_use_a_same_task_bank_whose_episodes_start_elsewhere(tmp_path, no_bank_module):
+def test_validation_may_use_a_same_task_bank_whose_episodes_start_elsewhere(tmp_path):
+    import shutil
+
     src = _drawer_demos(tmp_path / "bank-demos", [3, 4])
-    bank = tmp_path / "bank"
-    bank.mkdir()
-    manifest = {"tasks": {"drawer-open-v3": 2}, "sources": {"metaworld": {"datasets": {str(src): "x"}}}}
-    (bank / "manifest.json").write_text(json.dumps(manifest))
+    bank = make_bank(tmp_path, [src])
     cfg = read_run_config(make_run(tmp_path, "p", {"policy_type": "random", "bank_path": str(bank)}))
     with pytest.raises(LeakageError, match="evaluated task"):
         check_leakage(cfg, ["drawer-open-v3"], [10, 11])  # an evaluation never allows it
     check_leakage(cfg, ["drawer-open-v3"], [10, 11], task_in_bank=True)
     with pytest.raises(LeakageError, match=r"\('drawer-open-v3', 4\)"):
         check_leakage(cfg, ["drawer-open-v3"], [4, 10], task_in_bank=True)
-    manifest["sources"]["metaworld"]["datasets"] = {str(tmp_path / "moved"): "x"}
-    (bank / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(FileNotFoundError, match="moved"):
+    shutil.move(src, tmp_path / "moved")
+    with pytest.raises(LeakageError, match="bank-demos"):
         check_leakage(cfg, ["drawer-open-v3"], [10, 11], task_in_bank=True)

@@ -6,7 +6,9 @@ from pathlib import Path
 
 from raea.eval.cells import CellKey, CellParams, CellResult, RolloutRecord
 from raea.eval.report import write_report
-from raea.eval.reproduce import ABLATIONS, METHOD_NOTES, PRESETS
+from raea.eval.reproduce.presets import ABLATIONS, METHOD_NOTES, PRESETS
+from raea.eval.reproduce.stages import resolve
+from raea.sim.base import get_suite
 
 
 def _cell(method: str, task: str, seed: int, successes: int, n: int = 10, demos: int = 10) -> CellResult:
@@ -16,11 +18,12 @@ def _cell(method: str, task: str, seed: int, successes: int, n: int = 10, demos:
 
 
 def _report(tmp_path: Path, cells: list[CellResult], progress=None) -> str:
-    preset = PRESETS["pilot"]
+    preset = resolve("metaworld", PRESETS["pilot"])
     out = tmp_path / "report"
     path = write_report(
         cells,
         preset,
+        spec=get_suite("metaworld"),
         work=tmp_path,
         out=out,
         main_methods=("raea", "bc"),

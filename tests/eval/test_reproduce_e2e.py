@@ -11,8 +11,12 @@ import json
 import pytest
 
 from raea.cli import main
+from raea.errors import UserError
 from raea.eval.cells import load_cells
-from raea.eval.reproduce import DONE_MARKER, PRESETS, ReproduceConfig, bank_tasks, plan, recorded_cells
+from raea.eval.reproduce import ReproduceCmd
+from raea.eval.reproduce.presets import PRESETS
+from raea.eval.reproduce.record import recorded_cells
+from raea.eval.reproduce.stages import DONE_MARKER, plan, resolve
 
 
 @pytest.fixture(scope="module")
@@ -76,20 +80,20 @@ def test_the_record_counts_only_cells_of_the_same_protocol(smoke):
     from dataclasses import replace
 
     work, report, _ = smoke
-    p = PRESETS["smoke"]
+    p = resolve("metaworld", PRESETS["smoke"])
     jobs = [j for _, group in plan(p, work) for j in group]
     assert {j.method for j in recorded_cells(p, report, jobs)} == {"raea", "bc"}
     for other in (
         replace(p, rollouts=3),
         replace(p, max_steps=41),
         replace(p, size=32),
-        replace(p, cameras="topview"),
+        replace(p, cameras=("topview",)),
     ):
         assert recorded_cells(other, report, jobs) == {}
 
 
 def test_runs_are_trained_evaluated_and_recorded_in_batches(tmp_path, monkeypatch):
-    from raea.eval import reproduce
+    import raea.eval.reproduce as reproduce
 
     calls: list[tuple[str, list[str]]] = []
     monkeypatch.setattr(reproduce, "collect_stage", lambda *a: calls.append(("collect", [])))
@@ -105,17 +109,15 @@ def test_runs_are_trained_evaluated_and_recorded_in_batches(tmp_path, monkeypatc
     monkeypatch.setattr(reproduce, "record_cells", lambda out, cells: calls.append(("record", [])))
     report = tmp_path / "report.md"
     report.write_text("report")
-    import raea.eval.report
-
     progress: list[dict] = []
 
-    def write(*a, **k):
-        progress.append(k["progress"])
+    def write(r, cmd, cells, prog):
+        progress.append(prog)
         return report
 
-    monkeypatch.setattr(raea.eval.report, "write_report", write)
-    cfg = ReproduceConfig(preset="smoke", work=tmp_path / "w", report=tmp_path / "r", batch_runs=1)
-    assert reproduce.run(cfg) == 0
+    monkeypatch.setattr(reproduce, "_write_report", write)
+    cfg = ReproduceCmd("metaworld", preset="smoke", work=tmp_path / "w", report=tmp_path / "r", batch_runs=1)
+    assert reproduce.reproduce(cfg) == 0
     assert calls == [
         ("collect", []),
         ("train", ["raea"]),
@@ -141,7 +143,7 @@ def test_rerun_skips_finished_work(smoke, capsys):
     assert main(args) == 0
     after = {p: p.stat().st_mtime_ns for p in (work / "eval" / "cells").rglob("*.json")}
     assert before == after  # no cell recomputed
-    assert "[reproduce] raea train" not in capsys.readouterr().err
+    assert "[reproduce] train" not in capsys.readouterr().err
     assert len([c for c in load_cells(work / "eval") if c.key.method in ("raea", "bc")]) == 2
 
 
@@ -152,39 +154,37 @@ def test_report_only_rewrites_the_report_from_finished_cells_and_runs_nothing(sm
     assert main([*args, "--report-only"]) == 0
     err = capsys.readouterr().err
     assert "| raea |" in (report / "report.md").read_text()
-    assert "[reproduce] raea " not in err and "report from 2 finished cells" in err
+    assert "[reproduce] train" not in err and "report from 2 finished cells" in err
     assert sorted((work / "eval" / "cells").rglob("*.json")) == cells_before
     # cells evaluated with other rollouts are not this preset's: nothing to report, and it says so
-    assert main([*args, "--report-only", "--rollouts", "5"]) == 1
+    assert main([*args, "--report-only", "--rollouts", "5"]) == 2
     assert "no group of this preset is finished" in capsys.readouterr().err
 
 
 def test_bank_never_holds_an_evaluated_task():
-    from dataclasses import replace
-
-    bad = replace(PRESETS["smoke"], bank_tasks=("drawer-open-v3", "reach-v3"))
-    with pytest.raises(ValueError, match="drawer-open-v3"):
-        bank_tasks(bad)
-    assert "drawer-open-v3" not in bank_tasks(replace(PRESETS["paper"]))
-    assert len(bank_tasks(PRESETS["paper"])) == 45
+    with pytest.raises(UserError, match="drawer-close-v3"):
+        resolve("metaworld", PRESETS["smoke"], tasks="drawer-close-v3")  # the smoke bank's task
+    paper = resolve("metaworld", PRESETS["paper"])
+    assert not set(paper.bank_tasks) & set(paper.tasks) and len(paper.bank_tasks) == 45
 
 
 def test_unknown_preset_and_method_are_refused():
-    with pytest.raises(ValueError, match="did you mean 'quick'"):
-        ReproduceConfig(preset="quik")
-    with pytest.raises(ValueError, match="did you mean 'raea'"):
-        ReproduceConfig(methods="rae")
-    with pytest.raises(ValueError, match="'ten'"):
-        ReproduceConfig(demos="10,ten")
-    with pytest.raises(ValueError, match="--batch-runs"):
-        ReproduceConfig(batch_runs=0)
-    assert ReproduceConfig(preset="paper", demos="10").resolved().demos == (10,)
+    with pytest.raises(UserError, match="Did you mean 'quick'"):
+        ReproduceCmd("metaworld", preset="quik")
+    with pytest.raises(UserError, match="Did you mean 'raea'"):
+        ReproduceCmd("metaworld", methods="rae")
+    with pytest.raises(UserError, match="'ten'"):
+        ReproduceCmd("metaworld", demos="10,ten")
+    with pytest.raises(UserError, match="--batch-runs"):
+        ReproduceCmd("metaworld", batch_runs=0)
+    with pytest.raises(UserError, match="Did you mean 'metaworld'"):
+        ReproduceCmd("metawrld")
+    assert ReproduceCmd("metaworld", preset="paper", demos="10").resolved().demos == (10,)
 
 
 def test_paper_plan_is_seed_major_then_ablations(tmp_path):
-    from raea.eval.reproduce import plan
-
-    groups = plan(PRESETS["paper"], tmp_path)
+    paper = resolve("metaworld", PRESETS["paper"])
+    groups = plan(paper, tmp_path)
     labels = [g for g, _ in groups]
     assert labels[:3] == ["seed 0, 10 demos", "seed 0, 25 demos", "seed 1, 10 demos"]
     assert labels[-3:] == ["ablations, seed 0", "ablations, seed 1", "ablations, seed 2"]
@@ -193,34 +193,40 @@ def test_paper_plan_is_seed_major_then_ablations(tmp_path):
     assert {j.method for j in first} == {"raea", "bc", "mlp", "vinn"} and len(first) == 20
     assert all(j.demos == 10 and j.seed == 0 for j in first)
     ablation = groups[-1][1]
-    assert {j.demos for j in ablation} == {10} and len(ablation) == 5 * len(PRESETS["paper"].ablations)
+    assert {j.demos for j in ablation} == {10} and len(ablation) == 5 * len(paper.ablations)
 
 
 def test_point_cloud_methods_get_point_cloud_demos(tmp_path, monkeypatch):
-    """Only the demo count the point-cloud ablation trains at is collected again, with --pointcloud."""
-    from dataclasses import replace
+    """Only the demo count the point-cloud ablation trains at is collected again, with point clouds."""
+    import raea.bank.commands
+    import raea.sim.collect
+    import raea.train.commands
+    from raea.eval.reproduce import stages
+    from raea.eval.reproduce.presets import METHODS
 
-    from raea.eval import reproduce
-
-    calls: list[list[str]] = []
-    monkeypatch.setattr(reproduce, "_raea", lambda args: calls.append(list(args)))
-    preset = replace(PRESETS["paper"], tasks=("hammer-v3",))
-    reproduce.collect_stage(preset, tmp_path, workers=2)
-    outs = [c[c.index("--out") + 1] for c in calls if c[0] == "collect" and "hammer-v3" in c]
+    collected: list = []
+    monkeypatch.setattr(raea.sim.collect, "run_collect", lambda cmd: collected.append(cmd) or 0)
+    monkeypatch.setattr(raea.bank.commands, "BuildCmd", lambda **kw: kw)
+    monkeypatch.setattr(raea.bank.commands, "run_build", lambda cmd: 0)
+    r = resolve("metaworld", PRESETS["paper"], tasks="hammer-v3")
+    stages.collect_stage(r, tmp_path, workers=2)
+    outs = [c.out for c in collected if c.tasks == "hammer-v3"]
     assert outs == [
-        str(tmp_path / "demos" / d) for d in ("hammer-v3-10", "hammer-v3-10-pointcloud", "hammer-v3-25")
+        tmp_path / "demos" / d for d in ("hammer-v3-10", "hammer-v3-10-pointcloud", "hammer-v3-25")
     ]
-    cloud = [c for c in calls if "--pointcloud" in c]
-    assert len(cloud) == 1 and cloud[0][cloud[0].index("--seed") + 1] == str(reproduce.DEMO_SEED)
-    assert reproduce.needs_pointcloud("raea-obs-pointcloud") and not reproduce.needs_pointcloud(
-        "raea-obs-video"
-    )
-    job = reproduce.Job("raea-obs-pointcloud", "hammer-v3", 10, 0, tmp_path / "run")
-    monkeypatch.setattr(reproduce, "_label", lambda *a: None)
+    cloud = [c for c in collected if c.pointcloud]
+    assert len(cloud) == 1 and cloud[0].seed == r.spec.seed_bases.demos
+    assert METHODS["raea-obs-pointcloud"].pointcloud and not METHODS["raea-obs-video"].pointcloud
+    trained: list = []
+    monkeypatch.setattr(raea.train.commands, "run_training", lambda cmd: trained.append(cmd))
+    monkeypatch.setattr(stages, "_label", lambda *a: None)
+    job = stages.Job("raea-obs-pointcloud", "hammer-v3", 10, 0, tmp_path / "run")
     job.run.mkdir()
-    reproduce.train_job(preset, tmp_path, job, threads=1)
-    assert calls[-1][calls[-1].index("--demos") + 1] == str(tmp_path / "demos" / "hammer-v3-10-pointcloud")
-    assert calls[-1][calls[-1].index("--observation") + 1] == "image+pointcloud"
+    (tmp_path / "demos" / "hammer-v3-10-pointcloud").mkdir(parents=True)  # collection was skipped above
+    (tmp_path / "bank").mkdir()
+    stages.train_job(r, tmp_path, job, threads=1)
+    assert trained[-1].demos == tmp_path / "demos" / "hammer-v3-10-pointcloud"
+    assert trained[-1].observation == "image+pointcloud" and trained[-1].bank == tmp_path / "bank"
 
 
 def test_point_cloud_and_video_observations_end_to_end(smoke):
@@ -247,7 +253,7 @@ def test_training_workers_start_with_one_blas_thread(tmp_path, monkeypatch):
     import concurrent.futures
     import os
 
-    from raea.eval import reproduce
+    from raea.eval.reproduce import stages
 
     seen: list[dict] = []
 
@@ -266,13 +272,13 @@ def test_training_workers_start_with_one_blas_thread(tmp_path, monkeypatch):
             future.set_result(fn(*args))
             return future
 
-    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", InlinePool)
+    monkeypatch.setattr(stages, "ProcessPoolExecutor", InlinePool)
     monkeypatch.setenv("OMP_NUM_THREADS", "2")
     monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
     trained: list[str] = []
-    monkeypatch.setattr(reproduce, "train_job", lambda p, work, job, threads: trained.append(job.task))
-    jobs = [reproduce.Job("bc", t, 2, 0, tmp_path / t) for t in ("a", "b")]
-    reproduce.train_group(PRESETS["smoke"], tmp_path, jobs, threads=None, workers=2)
+    monkeypatch.setattr(stages, "train_job", lambda p, work, job, threads: trained.append(job.task))
+    jobs = [stages.Job("bc", t, 2, 0, tmp_path / t) for t in ("a", "b")]
+    stages.train_group(resolve("metaworld", PRESETS["smoke"]), tmp_path, jobs, threads=None, workers=2)
     assert trained == ["a", "b"]
     assert seen == [{"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}]
     assert os.environ["OMP_NUM_THREADS"] == "2" and "OPENBLAS_NUM_THREADS" not in os.environ  # restored

@@ -8,18 +8,16 @@ from eval_synth import make_run
 
 import raea.eval.rollout as rollout
 from raea.cli import main
+from raea.errors import UserError
 from raea.eval.cells import CellKey, cell_path
-from raea.eval.policies import LeakageError, load_policy
-from raea.eval.rollout import (
-    SEED_STRIDE,
-    eval_env_seed,
-    evaluate_policy,
-    rollout_from_seeds,
-    validation_seeds,
-)
+from raea.eval.rollout import evaluate_policy, rollout_from_seeds, validation_seeds
 from raea.eval.video import read_mp4_frames
+from raea.run import load_policy
+from raea.sim.base import SEED_STRIDE, SimError, get_suite
 from raea.sim.collect import episode_seed
 from raea.sim.metaworld import EVAL_SEED_BASE
+
+eval_env_seed = get_suite("metaworld").eval_env_seed
 
 TASK = "drawer-open-v3"
 
@@ -28,7 +26,7 @@ def test_eval_seeds_are_disjoint_from_demo_seeds():
     seeds = {eval_env_seed(s, r) for s in range(3) for r in range(50)}
     assert len(seeds) == 150 and min(seeds) == EVAL_SEED_BASE
     assert eval_env_seed(1, 0) == EVAL_SEED_BASE + SEED_STRIDE
-    with pytest.raises(ValueError, match="rollout_index"):
+    with pytest.raises(SimError, match="rollout_index"):
         eval_env_seed(0, SEED_STRIDE)
 
 
@@ -119,28 +117,14 @@ def test_process_pool_matches_in_process(tmp_path, expert_run):
     assert {r.seed_index for r in pooled.cells[0].rollouts} == {0, 1}
 
 
-def test_leakage_guard_stops_the_evaluation(tmp_path, monkeypatch):
-    import sys
-
-    monkeypatch.setitem(sys.modules, "raea.bank", None)  # read the manifest directly
-    bank = tmp_path / "bank"
-    bank.mkdir()
-    (bank / "manifest.json").write_text(json.dumps({"tasks": [TASK, "door-open-v3"]}))
-    run = make_run(tmp_path, "leaky", {"policy_type": "expert", "bank_path": str(bank)})
-    with pytest.raises(LeakageError, match=TASK):
-        evaluate_policy(run, [TASK], out=tmp_path / "out", rollouts=1, seeds=[0], workers=1, progress=False)
-    assert not (tmp_path / "out" / "cells").exists()
-
-
 def test_cli_interface_prints_the_success_rate(tmp_path, expert_run, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     rc = main(
         [
             "eval",
+            "metaworld",
             "--policy",
             str(expert_run),
-            "--suite",
-            "metaworld",
             "--tasks",
             TASK,
             "--rollouts",
@@ -156,28 +140,24 @@ def test_cli_interface_prints_the_success_rate(tmp_path, expert_run, capsys, mon
     assert len(list((tmp_path / "runs" / "eval" / "videos").rglob("*.mp4"))) == 2
 
 
-def _exit_code(argv: list[str]) -> int:
-    try:
-        return main(argv)
-    except SystemExit as e:  # tyro reports config validation errors itself and exits with 2
-        return int(e.code or 0)
-
-
 def test_cli_reports_user_errors(tmp_path, expert_run, capsys):
-    assert (
-        _exit_code(["eval", "--policy", str(expert_run), "--tasks", "drawer-opn-v3", "--rollouts", "1"]) == 2
-    )
+    ev = ["eval", "metaworld", "--policy", str(expert_run)]
+    assert main([*ev, "--tasks", "drawer-opn-v3", "--rollouts", "1"]) == 2
     assert "drawer-open-v3" in capsys.readouterr().err
-    assert _exit_code(["eval", "--policy", str(expert_run), "--suite", "metawrld"]) == 2
-    assert "did you mean 'metaworld'" in " ".join(capsys.readouterr().err.split())
-    assert _exit_code(["eval", "--policy", str(expert_run), "--seeds", "0,x"]) == 2
+    assert main(["eval", "metawrld", "--policy", str(expert_run)]) == 2
+    assert "Did you mean 'metaworld'" in capsys.readouterr().err
+    assert main([*ev, "--seeds", "0,x"]) == 2
     assert "'x'" in capsys.readouterr().err
-    assert _exit_code(["eval", "--policy", str(tmp_path / "missing"), "--tasks", "drawer-open-v3"]) == 2
+    assert (
+        main(["eval", "metaworld", "--policy", str(tmp_path / "missing"), "--tasks", "drawer-open-v3"]) == 2
+    )
     assert "missing" in capsys.readouterr().err
+    assert main(["eval", "--policy", str(expert_run), "--suite", "metaworld"]) == 2
+    assert "positional" in capsys.readouterr().err
 
 
 def test_random_policy_rollout_is_bounded(tmp_path):
-    from raea.eval.policies import RandomPolicy
+    from raea.eval.reference import RandomPolicy
     from raea.eval.rollout import run_episode
     from raea.sim.metaworld import MetaWorldEnv
 
@@ -193,20 +173,22 @@ def test_parse_seeds():
     assert parse_seeds("0") == (0,)
     assert parse_seeds("0,2, 5") == (0, 2, 5)
     assert parse_seeds("0-3,7") == (0, 1, 2, 3, 7)
-    for bad in ("", "1,1", "-2", "a"):
-        with pytest.raises(ValueError):
+    for bad in ("", "1,1", "-2", "a", "0-5000"):
+        with pytest.raises(UserError):
             parse_seeds(bad)
 
 
 def test_validation_rollouts_start_from_the_given_seeds(tmp_path, expert_run, random_run):
-    seeds = validation_seeds(TASK, 3)
+    seeds = validation_seeds("metaworld", TASK, 3)
     assert len(set(seeds)) == 3 and max(seeds) < EVAL_SEED_BASE
-    assert seeds[0] == episode_seed(2, TASK, 0, 0)  # the first held-out demo's start (raea collect --seed 2)
+    assert seeds[0] == episode_seed(
+        2, TASK, 0, 0, EVAL_SEED_BASE
+    )  # the first held-out demo's start (--seed 2)
     got = rollout_from_seeds(expert_run, TASK, seeds)
     assert [r.env_seed for r in got] == seeds and all(r.success for r in got)
     assert [r.success for r in rollout_from_seeds(random_run, TASK, seeds[:1])] == [False]
     assert not any(tmp_path.rglob("cells"))  # validation writes nothing
-    with pytest.raises(ValueError, match="validation env seeds"):
+    with pytest.raises(UserError, match="validation env seeds"):
         rollout_from_seeds(expert_run, TASK, [EVAL_SEED_BASE])  # an evaluation seed is refused
 
 
@@ -216,7 +198,7 @@ def test_cli_compares_the_first_policy_with_the_others_from_the_same_starts(
     # the comparison pairs cells by (task, training seed): the random policy gets the expert's seed, 0
     random_run = make_run(tmp_path, "random0", {"policy_type": "random", "image_size": 64, "seed": 0})
     monkeypatch.chdir(tmp_path)
-    argv = ["eval", "--policy", str(expert_run), "--policy", str(random_run), "--tasks", TASK]
+    argv = ["eval", "metaworld", "--policy", str(expert_run), "--policy", str(random_run), "--tasks", TASK]
     assert main([*argv, "--rollouts", "2", "--seeds", "0", "--videos", "0", "--no-progress"]) == 0
     out = capsys.readouterr().out
     assert "expert against each other policy" in out

@@ -1,7 +1,8 @@
-"""RAEAConfig validation: bad values raise ValueError naming the value."""
+"""RAEAConfig validation: bad values raise UserError naming the value."""
 
 import pytest
 
+from raea.errors import UserError
 from raea.policy.configuration_raea import RAEAConfig
 
 
@@ -26,13 +27,13 @@ def test_defaults_are_valid_and_round_trip() -> None:
     ],
 )
 def test_bad_values_are_named(kwargs: dict, needle: str) -> None:
-    with pytest.raises(ValueError) as err:
+    with pytest.raises(UserError) as err:
         RAEAConfig(**kwargs)
     assert needle in str(err.value)
 
 
 def test_unknown_field_in_dict_suggests() -> None:
-    with pytest.raises(ValueError, match="d_model"):
+    with pytest.raises(UserError, match="d_model"):
         RAEAConfig.from_dict({"d_modle": 64})
 
 

@@ -5,7 +5,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from raea.policy.modeling_raea import RAEAGenerator, masked_mse
-from raea.train.data import SyntheticCopyTask, tiny_config
+from raea.testing import SyntheticCopyTask, tiny_config
 
 
 def _batch(cfg, seed=0, B=6):

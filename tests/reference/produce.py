@@ -85,26 +85,32 @@ def run(root: Path) -> dict[str, Any]:
 
     torch.set_num_threads(1)
     from raea.bank.build import BuildConfig, build_bank
-    from raea.datasets.lerobot import LeRobotDataset
+    from raea.datasets import open_dataset
     from raea.encoders import load_encoders
-    from raea.eval.policies import load_policy
-    from raea.eval.rollout import eval_env_seed, run_episode
-    from raea.sim.collect import MetaWorldCollect, collect
-    from raea.sim.metaworld import MetaWorldEnv, instructions
+    from raea.eval.rollout import run_episode
+    from raea.run import load_policy
+    from raea.sim.base import get_suite
+    from raea.sim.collect import CollectCmd, collect
     from raea.train.commands import TrainCmd, run_training
 
+    suite = get_suite("metaworld")
     demos, bank_demos, bank = root / "demos", root / "bank-demos", root / "bank"
-    collect(MetaWorldCollect(TASK, demos, episodes=2, cameras=CAMERAS, size=SIZE, seed=0, workers=1))
-    collect(
-        MetaWorldCollect(BANK_TASK, bank_demos, episodes=2, cameras=CAMERAS, size=SIZE, seed=1, workers=1)
-    )
-    ds = LeRobotDataset(demos)
+    common: dict[str, Any] = {
+        "episodes": 2,
+        "cameras": CAMERAS,
+        "size": SIZE,
+        "workers": 1,
+        "progress": False,
+    }
+    collect(CollectCmd("metaworld", TASK, demos, seed=0, **common))
+    collect(CollectCmd("metaworld", BANK_TASK, bank_demos, seed=1, **common))
+    ds = open_dataset(demos)
     frames, means = [], []
     for ep in ds:
         frames += [ep.images[c] for c in sorted(ep.images)] + [ep.actions, ep.proprio]
         means.append([float(ep.images[c].astype(np.float64).mean()) for c in sorted(ep.images)])
     encoder = load_encoders(("text", "image"))
-    build_bank(bank, [(str(bank_demos), LeRobotDataset(bank_demos))], encoder, BuildConfig(), progress=False)
+    build_bank(bank, [(str(bank_demos), open_dataset(bank_demos))], encoder, BuildConfig(), progress=False)
     from raea.bank.store import MemoryBank
 
     vectors = np.asarray(MemoryBank.open(bank).vectors)
@@ -127,11 +133,11 @@ def run(root: Path) -> dict[str, Any]:
 
     weights = load_file(str(run_dir / "model.safetensors"))
     policy = _Recorder(load_policy(run_dir))
-    env = MetaWorldEnv(TASK, cameras=CAMERAS.split(","), size=SIZE)
+    env = suite.make_env(TASK, cameras=CAMERAS.split(","), size=SIZE)
     rollouts = []
     for r in range(2):
         policy.actions = []
-        run_episode(policy, env, TASK, eval_env_seed(0, r), instructions(TASK)[r], ROLLOUT_STEPS)
+        run_episode(policy, env, TASK, suite.eval_env_seed(0, r), suite.instructions(TASK)[r], ROLLOUT_STEPS)
         rollouts.append(np.stack(policy.actions))
     env.close()
     names = sorted(weights)

@@ -9,26 +9,27 @@ import numpy as np
 import pytest
 
 from raea.cli import main
-from raea.datasets.lerobot import DatasetError, LeRobotDataset
+from raea.datasets import DatasetError, LeRobotDataset
+from raea.sim.base import SimError
 from raea.sim.collect import (
     MAX_TRIES,
+    CollectCmd,
     EpisodeResult,
-    MetaWorldCollect,
     collect,
     episode_id,
     episode_seed,
     rollout,
 )
-from raea.sim.instructions import instructions
 from raea.sim.metaworld import EVAL_SEED_BASE, MetaWorldEnv
+from raea.sim.metaworld.paraphrases import instructions
 
 TASK = "drawer-open-v3"
 
 
-def _cfg(out: Path, **kw: object) -> MetaWorldCollect:
+def _cfg(out: Path, **kw: object) -> CollectCmd:
     base: dict = dict(tasks=TASK, out=out, episodes=2, cameras="corner,topview", size=64, seed=0, workers=1)
     base.update(kw)
-    return MetaWorldCollect(**base)
+    return CollectCmd("metaworld", **base)
 
 
 @pytest.fixture(scope="module")
@@ -41,12 +42,12 @@ def in_process(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_episode_seeds() -> None:
-    seeds = {episode_seed(0, TASK, j, k) for j in range(20) for k in range(MAX_TRIES)}
+    seeds = {episode_seed(0, TASK, j, k, EVAL_SEED_BASE) for j in range(20) for k in range(MAX_TRIES)}
     assert len(seeds) == 20 * MAX_TRIES  # no collisions within a task
     assert all(0 <= s < EVAL_SEED_BASE for s in seeds)
-    assert episode_seed(0, TASK, 3, 1) == episode_seed(0, TASK, 3, 1)
-    assert episode_seed(0, TASK, 3, 1) != episode_seed(1, TASK, 3, 1)
-    assert episode_seed(0, TASK, 3, 1) != episode_seed(0, "hammer-v3", 3, 1)
+    assert episode_seed(0, TASK, 3, 1, EVAL_SEED_BASE) == episode_seed(0, TASK, 3, 1, EVAL_SEED_BASE)
+    assert episode_seed(0, TASK, 3, 1, EVAL_SEED_BASE) != episode_seed(1, TASK, 3, 1, EVAL_SEED_BASE)
+    assert episode_seed(0, TASK, 3, 1, EVAL_SEED_BASE) != episode_seed(0, "hammer-v3", 3, 1, EVAL_SEED_BASE)
     assert episode_id(TASK, 7) == "drawer-open-v3/000007"
 
 
@@ -60,7 +61,7 @@ def test_round_trip_through_the_store(in_process: Path) -> None:
     for j in range(2):
         ep = ds[j]
         assert ep.episode_id == f"{TASK}/{j:06d}" and ep.task == TASK and ep.source == "metaworld"
-        assert ep.seed in {episode_seed(0, TASK, j, k) for k in range(MAX_TRIES)}
+        assert ep.seed in {episode_seed(0, TASK, j, k, EVAL_SEED_BASE) for k in range(MAX_TRIES)}
         assert list(ep.instructions) == list(instructions(TASK))
         assert ep.images["corner"].shape == (ep.length, 64, 64, 3)
         assert ep.extra["environment_state"].shape == (ep.length, 39)
@@ -131,8 +132,8 @@ def test_a_folder_with_a_different_dataset_is_refused(tmp_path: Path, capsys: py
 def test_bad_flags(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     base = ["collect", "metaworld", "--out", str(tmp_path / "x")]
     assert main([*base, "--tasks", "drawer-opn-v3"]) == 2
-    err = capsys.readouterr().err  # tyro wraps the message in a box: look for whole tokens
-    assert "'drawer-opn-v3'." in err and "'drawer-open-v3'," in err
+    err = capsys.readouterr().err
+    assert "'drawer-opn-v3'." in err and "'drawer-open-v3'?" in err and len(err.splitlines()) <= 2
     assert main([*base, "--tasks", TASK, "--cameras", "corner,cornr2"]) == 2
     err = capsys.readouterr().err
     assert "'cornr2'." in err and "'corner2'" in err
@@ -140,8 +141,8 @@ def test_bad_flags(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     err = capsys.readouterr().err
     assert "--episodes" in err and "got 0" in err
     assert not (tmp_path / "x").exists()
-    with pytest.raises(ValueError, match="--size"):
-        MetaWorldCollect(tasks=TASK, out=tmp_path, size=4)
+    with pytest.raises(SimError, match="--size"):
+        CollectCmd("metaworld", tasks=TASK, out=tmp_path, size=4)
 
 
 @pytest.mark.slow

@@ -7,9 +7,10 @@ import itertools
 import numpy as np
 import pytest
 
-from raea.sim.instructions import INSTRUCTIONS, instructions
+from raea.sim.base import SimError
 from raea.sim.metaworld import ALL_TASKS
 from raea.sim.metaworld import instructions as mw_instructions
+from raea.sim.metaworld.paraphrases import INSTRUCTIONS, instructions
 
 
 def test_fifty_tasks_times_five_distinct_paraphrases() -> None:
@@ -67,7 +68,7 @@ def test_near_neighbours_keep_their_distinguishing_detail(
 
 
 def test_unknown_task_suggests() -> None:
-    with pytest.raises(ValueError, match=r"'door-opne-v3'.*Did you mean 'door-open-v3'"):
+    with pytest.raises(SimError, match=r"'door-opne-v3'.*Did you mean 'door-open-v3'"):
         instructions("door-opne-v3")
 
 

@@ -6,19 +6,20 @@ import mujoco
 import numpy as np
 import pytest
 
-from raea.sim.metaworld import (
+from raea.sim.base import SimError
+from raea.sim.metaworld import SUITE
+from raea.sim.metaworld.env import (
     ALL_TASKS,
     EMBODIMENT,
     EVAL_SEED_BASE,
-    SUITES,
     WORKSPACE_HIGH,
     WORKSPACE_LOW,
     MetaWorldEnv,
-    backproject,
-    crop_and_sample,
-    resolve_cameras,
-    resolve_tasks,
 )
+from raea.sim.mujoco_render import backproject, crop_and_sample
+
+SUITES = SUITE.task_sets
+resolve_tasks, resolve_cameras = SUITE.resolve_tasks, SUITE.resolve_cameras
 
 
 def test_task_lists() -> None:
@@ -53,17 +54,17 @@ def test_resolve_tasks_names_suites_all() -> None:
 
 
 def test_resolve_tasks_unknown_suggests() -> None:
-    with pytest.raises(ValueError, match=r"'drawer-opn-v3'.*Did you mean 'drawer-open-v3'"):
+    with pytest.raises(SimError, match=r"'drawer-opn-v3'.*Did you mean 'drawer-open-v3'"):
         resolve_tasks("hammer-v3,drawer-opn-v3")
-    with pytest.raises(ValueError, match="no tasks"):
+    with pytest.raises(SimError, match="no tasks"):
         resolve_tasks(" , ")
 
 
 def test_resolve_cameras() -> None:
     assert resolve_cameras("corner,topview") == ["corner", "topview"]
-    with pytest.raises(ValueError, match=r"'cornr'.*Did you mean 'corner'"):
+    with pytest.raises(SimError, match=r"'cornr'.*Did you mean 'corner'"):
         resolve_cameras("cornr")
-    with pytest.raises(ValueError, match="twice"):
+    with pytest.raises(SimError, match="twice"):
         resolve_cameras("corner,corner")
 
 
@@ -143,7 +144,7 @@ def test_crop_and_sample() -> None:
     rng = np.random.default_rng(0)
     inside = np.array([[0.0, 0.6, 0.1], [0.1, 0.7, 0.2]], np.float32)
     outside = np.array([[5.0, 0.6, 0.1], [0.0, 0.6, -0.5]], np.float32)
-    out = crop_and_sample(np.concatenate([inside, outside]), 5, rng)
+    out = crop_and_sample(np.concatenate([inside, outside]), WORKSPACE_LOW, WORKSPACE_HIGH, 5, rng)
     assert out.shape == (5, 3)
     assert all(any(np.array_equal(p, q) for q in inside) for p in out)
 
@@ -187,17 +188,17 @@ def test_rendering_toggle_keeps_physics() -> None:
 
 
 def test_bad_inputs() -> None:
-    with pytest.raises(ValueError, match=r"'drawer-open-v2'.*Did you mean 'drawer-open-v3'"):
+    with pytest.raises(SimError, match=r"'drawer-open-v2'.*Did you mean 'drawer-open-v3'"):
         MetaWorldEnv("drawer-open-v2", render=False)
-    with pytest.raises(ValueError, match="render=True"):
+    with pytest.raises(SimError, match="render=True"):
         MetaWorldEnv("reach-v3", depth=True, render=False)
     with MetaWorldEnv("reach-v3", render=False) as env:
         env.reset(0)
-        with pytest.raises(ValueError, match="4 finite numbers"):
+        with pytest.raises(SimError, match="4 finite numbers"):
             env.step(np.zeros(3))
-        with pytest.raises(ValueError, match="non-negative"):
+        with pytest.raises(SimError, match="non-negative"):
             env.reset(-1)
-        with pytest.raises(ValueError, match="render=False"):
+        with pytest.raises(SimError, match="render=False"):
             env.set_rendering(True)
 
 
@@ -236,7 +237,7 @@ def test_expert_succeeds_on_suite(task: str) -> None:
 @pytest.mark.parametrize("camera", ["topview", "corner", "corner2"])
 def test_backprojected_table_lies_on_the_plane_z0(camera: str) -> None:
     """Known answer: the table top is the plane z = 0, seen straight down (topview) or obliquely (corners)."""
-    from raea.sim.metaworld import _intrinsics
+    from raea.sim.mujoco_render import focal_length as _intrinsics
 
     with MetaWorldEnv("reach-v3", cameras=(camera,), size=64, depth=True) as env:
         env.reset(seed=0)

@@ -10,11 +10,14 @@ import torch
 from train_synth import CAMS, EMB, build_toy_bank, fake_encoder, make_episode, train_cmd, write_demos
 
 from raea.bank import MemoryBank, Retriever, RetrieverConfig
-from raea.datasets.lerobot import LeRobotDataset
+from raea.datasets import LeRobotDataset
+from raea.errors import UserError
+from raea.policy.batch import gather_retrieved
 from raea.policy.configuration_raea import RAEAConfig
 from raea.policy.policy import RAEAPolicy
+from raea.train.batches import DemoBatchSource
 from raea.train.commands import TrainCmd, run_training
-from raea.train.data import DemoBatchSource, cache_features, demo_normalizer, gather_retrieved
+from raea.train.features import cache_features, demo_normalizer
 
 
 @pytest.fixture(scope="module")
@@ -132,7 +135,7 @@ def test_fragment_dropout_empties_whole_fragments_in_training_only(world) -> Non
     )
     assert float(half["ret_actions"][~kept].abs().sum()) == 0.0
     assert next(source(1.0, training=False).batches_in_order(8))["ret_valid"].all()  # validation: no dropout
-    with pytest.raises(ValueError, match="fragment_dropout"):
+    with pytest.raises(UserError, match="fragment_dropout"):
         source(1.5)
 
 
@@ -147,13 +150,13 @@ def test_missing_stats_for_a_bank_embodiment_is_an_error(world) -> None:
 
 
 def test_bad_arguments_are_named(tmp_path) -> None:
-    with pytest.raises(FileNotFoundError, match="nowhere"):
+    with pytest.raises(UserError, match="nowhere"):
         TrainCmd(demos=tmp_path / "nowhere", out=tmp_path / "run")
-    with pytest.raises(ValueError, match="'literal'"):
+    with pytest.raises(UserError, match="'literal'"):
         TrainCmd(demos=tmp_path, out=tmp_path / "run", cross_attention="literl")
-    with pytest.raises(ValueError, match="'paper'"):
+    with pytest.raises(UserError, match="'paper'"):
         TrainCmd(demos=tmp_path, out=tmp_path / "run", preset="papr")
-    with pytest.raises(ValueError, match="--fragment-dropout.*1.5"):
+    with pytest.raises(UserError, match="--fragment-dropout.*1.5"):
         TrainCmd(demos=tmp_path, out=tmp_path / "run", fragment_dropout=1.5)
 
 

@@ -15,21 +15,20 @@ import pytest
 import torch
 from train_synth import CAMS, EMB, build_toy_bank, fake_encoder, make_episode, train_cmd
 
-from raea.datasets.lerobot import LeRobotDataset
+from raea.datasets import LeRobotDataset
+from raea.errors import UserError
+from raea.policy.batch import video_indices
 from raea.policy.configuration_raea import RAEAConfig, parse_observation
 from raea.policy.modeling_raea import RAEAGenerator
 from raea.policy.policy import RAEAPolicy
+from raea.testing import SyntheticCopyTask, tiny_config
 from raea.train.commands import TrainCmd, run_training
-from raea.train.data import (
-    SyntheticCopyTask,
-    cache_features,
-    tiny_config,
-    video_indices,
-    with_observation_modality,
-)
+from raea.train.features import cache_features, with_observation_modality
 from raea.train.trainer import TrainConfig, Trainer
 
 POINTS = 64
+BOUNDS = ((-0.6, 0.2, -0.05), (0.6, 1.1, 0.55))
+"""The workspace the toy clouds move in (Meta-World's table top)."""
 
 
 def _cloud_episode(task: str, k: int, T: int = 10):
@@ -43,7 +42,7 @@ def _cloud_episode(task: str, k: int, T: int = 10):
 
 
 def _write_cloud_demos(root, n: int = 3, T: int = 10):
-    from raea.datasets.lerobot import LeRobotWriter
+    from raea.datasets import LeRobotWriter
 
     with LeRobotWriter(
         root,
@@ -73,13 +72,13 @@ def world(tmp_path_factory):
 def test_observation_spec_is_parsed_and_checked() -> None:
     assert parse_observation("image+pointcloud+video") == ("image", "pointcloud", "video")
     assert RAEAConfig(use_pointcloud=True, video_frames=2).observation == "image+pointcloud+video"
-    with pytest.raises(ValueError, match="Did you mean 'pointcloud'"):
+    with pytest.raises(UserError, match="Did you mean 'pointcloud'"):
         parse_observation("image+pointclod")
-    with pytest.raises(ValueError, match="no 'image'"):
+    with pytest.raises(UserError, match="no 'image'"):
         parse_observation("pointcloud")
-    with pytest.raises(ValueError, match="twice"):
+    with pytest.raises(UserError, match="twice"):
         parse_observation("image+video+video")
-    with pytest.raises(ValueError, match="video_frames"):
+    with pytest.raises(UserError, match="video_frames"):
         RAEAConfig(video_frames=-1)
 
 
@@ -152,7 +151,7 @@ def test_demos_without_point_clouds_are_refused_by_name(tmp_path) -> None:
     demos = LeRobotDataset(write_demos(tmp_path / "plain", n=1))
     feats = cache_features(demos, enc, list(CAMS), tmp_path / "cache", progress=False)
     assert with_observation_modality(feats, demos, ("image", "video"), None, tmp_path / "cache") is feats
-    with pytest.raises(ValueError, match="--pointcloud"):
+    with pytest.raises(UserError, match="--pointcloud"):
         with_observation_modality(
             feats, demos, ("image", "pointcloud"), enc.encoders["image"], tmp_path / "c"
         )
@@ -164,11 +163,11 @@ def test_point_cloud_features_are_cached_per_view(world) -> None:
     feats = cache_features(ds, enc, list(CAMS), root / "cache", progress=False)
     image = enc.encoders["image"]
     first = with_observation_modality(
-        feats, ds, ("image", "pointcloud"), image, root / "cache", progress=False
+        feats, ds, ("image", "pointcloud"), image, root / "cache", pointcloud_bounds=BOUNDS, progress=False
     )
     calls = image.calls
     again = with_observation_modality(
-        feats, ds, ("image", "pointcloud"), image, root / "cache", progress=False
+        feats, ds, ("image", "pointcloud"), image, root / "cache", pointcloud_bounds=BOUNDS, progress=False
     )
     assert image.calls == calls, "the second pass must read the cache"
     for f, g in zip(first, again, strict=True):
@@ -192,7 +191,10 @@ def _observation(ep, t: int, cloud: bool = True) -> dict:
 
 def test_training_and_the_policy_see_the_same_tokens(world) -> None:
     root, enc, _, _ = world
-    cmd = _cmd(world, "pc-video", observation="image+pointcloud+video", video_frames=2)
+    bounds = ",".join(str(v) for v in (*BOUNDS[0], *BOUNDS[1]))
+    cmd = _cmd(
+        world, "pc-video", observation="image+pointcloud+video", video_frames=2, pointcloud_bounds=bounds
+    )
     run_training(cmd, encoder=enc)
     meta = json.loads((cmd.out / "config.json").read_text())
     assert meta["observation"] == "image+pointcloud+video" and meta["pointcloud_points"] == POINTS
@@ -220,6 +222,7 @@ def test_training_and_the_policy_see_the_same_tokens(world) -> None:
         ("image", "pointcloud"),
         enc.encoders["image"],
         root / "cache",
+        pointcloud_bounds=BOUNDS,
         progress=False,
     )
     f = next(f for f in feats if f.episode_id == ep.episode_id)
@@ -230,16 +233,17 @@ def test_training_and_the_policy_see_the_same_tokens(world) -> None:
     np.testing.assert_allclose(first["video_vec"][0].numpy(), f.pooled[[0, 0]], atol=1e-5)
 
     policy.reset()
-    with pytest.raises(ValueError, match="no 'pointcloud'"):
+    with pytest.raises(UserError, match="no 'pointcloud'"):
         policy.select_action(_observation(ep, 0, cloud=False))
-    with pytest.raises(ValueError, match="n_action_steps must be 2"):
+    with pytest.raises(UserError, match="n_action_steps must be 2"):
         RAEAPolicy.from_pretrained(cmd.out, encoder=enc, n_action_steps=1)
 
 
 def test_eval_harness_gives_the_policy_point_clouds(tmp_path) -> None:
     """A run whose config.json names pointcloud_points gets a Meta-World env that returns such clouds."""
-    from raea.eval.policies import read_run_config
     from raea.eval.rollout import _Worker
+    from raea.run import read_run_config
+    from raea.sim.base import get_suite
 
     (tmp_path / "config.json").write_text(
         json.dumps(
@@ -250,10 +254,11 @@ def test_eval_harness_gives_the_policy_point_clouds(tmp_path) -> None:
     assert cfg.pointcloud_points == 128
     worker = _Worker(max_steps=5)
     try:
-        env = worker.env("drawer-open-v3", cfg.cameras, cfg.image_size, cfg.pointcloud_points)
+        spec = get_suite("metaworld")
+        env = worker.env(spec, "drawer-open-v3", cfg.cameras, cfg.image_size, cfg.pointcloud_points)
         obs = env.reset(1_000_000_000)
         assert obs["pointcloud"].shape == (128, 3)
-        plain = worker.env("drawer-open-v3", cfg.cameras, cfg.image_size, None)
+        plain = worker.env(spec, "drawer-open-v3", cfg.cameras, cfg.image_size, None)
         assert "pointcloud" not in plain.reset(1_000_000_000)
     finally:
         worker.close()

@@ -9,11 +9,14 @@ import pytest
 from train_synth import CAMS, build_toy_bank, fake_encoder, make_episode, train_cmd, write_demos
 
 from raea.bank import Filter, MemoryBank, Retriever, RetrieverConfig
-from raea.datasets.lerobot import LeRobotDataset
+from raea.datasets import LeRobotDataset
+from raea.errors import UserError
+from raea.policy.batch import query_inputs
 from raea.policy.configuration_raea import RAEAConfig
 from raea.policy.policy import RAEAPolicy
+from raea.train.batches import DemoBatchSource
 from raea.train.commands import TrainCmd, run_training
-from raea.train.data import DemoBatchSource, cache_features, demo_normalizer, query_inputs
+from raea.train.features import cache_features, demo_normalizer
 
 INSTRUCTION = "do drawer-open-v3"
 
@@ -152,9 +155,9 @@ def test_policy_round_trip_text_and_no_diversity(world, monkeypatch) -> None:
 
     # the eval harness's loader (raea eval --policy RUN) reads the same fields
     import raea.encoders
-    from raea.eval.policies import load_policy
+    from raea.run import load_policy
 
-    monkeypatch.setattr(raea.encoders, "load_encoders", lambda *a, **kw: enc)
+    monkeypatch.setattr(raea.encoders, "encoders_for", lambda identity: enc)
     loaded = load_policy(cmd.out)
     assert isinstance(loaded, RAEAPolicy)
     assert loaded.query_mode == "text" and loaded.retriever.config.diversity_threshold is None
@@ -193,18 +196,18 @@ def test_image_policy_never_queries_the_instruction_and_old_runs_mean_both(world
 
     cfg["query"] = "txt"
     (cmd.out / "config.json").write_text(json.dumps(cfg))
-    with pytest.raises(ValueError, match=r"query must be one of .*'txt'.*Did you mean 'text'"):
+    with pytest.raises(UserError, match=r"query must be one of .*'txt'.*Did you mean 'text'"):
         RAEAPolicy.from_pretrained(cmd.out, encoder=enc)
 
 
 def test_bad_query_and_diversity_values_are_named(tmp_path) -> None:
-    with pytest.raises(ValueError, match=r"--query must be one of \['both', 'text', 'image'\], got 'txt'"):
+    with pytest.raises(UserError, match=r"--query must be one of \['both', 'text', 'image'\], got 'txt'"):
         TrainCmd(demos=tmp_path, out=tmp_path / "run", query="txt")
-    with pytest.raises(ValueError, match="--diversity must be >= -1.*-1.5"):
+    with pytest.raises(UserError, match="--diversity must be >= -1.*-1.5"):
         TrainCmd(demos=tmp_path, out=tmp_path / "run", diversity=-1.5)
-    with pytest.raises(ValueError, match="--diversity.*nan"):
+    with pytest.raises(UserError, match="--diversity.*nan"):
         TrainCmd(demos=tmp_path, out=tmp_path / "run", diversity=float("nan"))
-    with pytest.raises(ValueError, match="query must be one of.*'obs'"):
+    with pytest.raises(UserError, match="query must be one of.*'obs'"):
         query_inputs("obs", np.ones((1, 384)), np.ones((1, 1280)), np.ones(1, bool))
     assert TrainCmd(demos=tmp_path, out=tmp_path / "run").diversity_threshold == 0.9
     assert TrainCmd(demos=tmp_path, out=tmp_path / "run", diversity=3.0).diversity_threshold is None
@@ -246,5 +249,5 @@ def test_instruction_modality_reaches_training_and_the_policy(world, monkeypatch
     policy = RAEAPolicy.from_pretrained(cmd.out, encoder=enc)
     assert policy.instruction_mode == "text+audio"
     np.testing.assert_allclose(policy._instruction_vector(INSTRUCTION), fused, atol=1e-5)
-    with pytest.raises(ValueError, match="--instruction"):
+    with pytest.raises(UserError, match="--instruction"):
         _cmd(world, "bad", instruction="speech")

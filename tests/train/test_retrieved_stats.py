@@ -12,9 +12,11 @@ import numpy as np
 from train_synth import CAMS, EMB, build_toy_bank, fake_encoder, make_episode
 
 from raea.bank import MemoryBank, Retriever, RetrieverConfig
-from raea.datasets.lerobot import LeRobotDataset, LeRobotWriter
+from raea.datasets import LeRobotDataset, LeRobotWriter
 from raea.policy.normalize import STD_FLOOR, Normalizer
-from raea.train.data import DemoBatchSource, cache_features, demo_normalizer, tiny_config
+from raea.testing import tiny_config
+from raea.train.batches import DemoBatchSource
+from raea.train.features import cache_features, demo_normalizer
 
 
 def _constant_gripper_demos(root):

@@ -4,8 +4,9 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from raea.errors import UserError
 from raea.policy.modeling_raea import RAEAGenerator
-from raea.train.data import SyntheticCopyTask, tiny_config
+from raea.testing import SyntheticCopyTask, tiny_config
 from raea.train.trainer import (
     PRESETS,
     TrainConfig,
@@ -91,8 +92,8 @@ def test_schedule_warmup_then_linear_decay() -> None:
 def test_presets() -> None:
     assert PRESETS["paper"].lr == 3e-5 and PRESETS["paper"].weight_decay == 1e-6
     assert PRESETS["paper"].warmup_frac == 0.02 and PRESETS["paper"].grad_clip == 1.0
-    with pytest.raises(ValueError, match="'paper'"):
+    with pytest.raises(UserError, match="'paper'"):
         get_preset("papr")
-    with pytest.raises(ValueError, match="steps.*0"):
+    with pytest.raises(UserError, match="steps.*0"):
         TrainConfig(steps=0)
     assert TrainConfig(lr=0.5).optim.lr == 0.5

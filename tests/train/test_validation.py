@@ -9,9 +9,12 @@ import pytest
 import torch
 from train_synth import CAMS, EMB, build_toy_bank, fake_encoder, make_episode, write_demos
 
-from raea.datasets.lerobot import LeRobotDataset, LeRobotWriter
+from raea.datasets import LeRobotDataset, LeRobotWriter
+from raea.errors import UserError
+from raea.testing import tiny_config
+from raea.train.batches import DemoBatchSource, validation_mse
 from raea.train.commands import TrainCmd, run_training
-from raea.train.data import DemoBatchSource, cache_features, demo_normalizer, tiny_config, validation_mse
+from raea.train.features import cache_features, demo_normalizer
 
 
 def _write(root, ks):
@@ -74,9 +77,9 @@ def test_train_writes_val_mse_and_refuses_shared_episodes(tmp_path):
     again = validate_run(tmp_path / "run", val, cache_dir=tmp_path / "cache", progress=False, encoder=enc)
     assert again["val_mse"] == pytest.approx(summary["val_mse"], rel=1e-5)  # the saved run gives the same
     assert main(["validate", "--policy", str(tmp_path / "run"), "--demos", str(tmp_path / "nope")]) == 2
-    with pytest.raises(ValueError, match="share"):
+    with pytest.raises(UserError, match="share"):
         run_training(TrainCmd(out=tmp_path / "run2", val_demos=shared, **common), encoder=enc)
-    with pytest.raises(FileNotFoundError, match="--val-demos"):
+    with pytest.raises(UserError, match="--val-demos"):
         TrainCmd(out=tmp_path / "run3", val_demos=tmp_path / "nope", **common)
 
 
@@ -91,9 +94,11 @@ def test_validation_rollouts_start_from_the_held_out_demos_seed(tmp_path):
     with LeRobotWriter(tmp_path / "val", fingerprint={"seed": 5}, **kw) as w:
         w.add_episode(make_episode("drawer-open-v3", 0))
     got = validation_rollouts(run, tmp_path / "val", 2, workers=1, progress=False)
-    seeds = validation_seeds("drawer-open-v3", 2, 5)  # the demos' collection seed, not the default 2
-    assert seeds != validation_seeds("drawer-open-v3", 2)
+    seeds = validation_seeds(
+        "metaworld", "drawer-open-v3", 2, 5
+    )  # the demos' collection seed, not the default 2
+    assert seeds != validation_seeds("metaworld", "drawer-open-v3", 2)
     assert got["seed_base"] == 5 and got["success_rate"] == 1.0
     assert got["per_task"] == {"drawer-open-v3": {"successes": 2, "n": 2, "env_seeds": seeds}}
-    with pytest.raises(ValueError, match="no collection seed"):
+    with pytest.raises(UserError, match="no collection seed"):
         validation_rollouts(run, _write(tmp_path / "plain", [1]), 2, workers=1, progress=False)

@@ -87,7 +87,7 @@ def make_episode(task: str, k: int, T: int = 10, emb: EmbodimentSpec = EMB, sour
 
 
 def write_demos(root: Path, task: str = "drawer-open-v3", n: int = 3, T: int = 10) -> Path:
-    from raea.datasets.lerobot import LeRobotWriter
+    from raea.datasets import LeRobotWriter
 
     with LeRobotWriter(root, embodiment=EMB, fps=10.0, robot_type="sawyer", source="toy", cameras=CAMS) as w:
         for k in range(n):

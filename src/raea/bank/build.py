@@ -1,4 +1,4 @@
-"""Building the policy memory bank M from episode datasets (paper §3.2; DESIGN.md "memory bank").
+"""Building the policy memory bank M from episode datasets (paper §3.2).
 
 Each episode is cut into fragments (:func:`raea.schema.make_fragments`); every fragment's instruction is
 text-encoded (``instr_vec``, 384-d) and its keyframe images are image-encoded per camera and averaged
@@ -17,7 +17,7 @@ import json
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple
 
 import numpy as np
 from tqdm import tqdm
@@ -40,6 +40,7 @@ from raea.bank.manifest import (
     write_manifest,
 )
 from raea.bank.segments import fragments_table, read_segment, write_segment
+from raea.datasets import EpisodeSource
 from raea.schema import EmbodimentSpec, Episode, Fragment, make_fragments
 
 DEFAULT_FRAGMENT_LENGTH = 16
@@ -58,14 +59,6 @@ class EpisodeInfo(NamedTuple):
     source: str
     episode_id: str
     embodiment: EmbodimentSpec
-
-
-class EpisodeSource(Protocol):
-    """What the builder needs from a dataset (``raea.datasets.lerobot.LeRobotDataset`` satisfies it)."""
-
-    def __len__(self) -> int: ...
-    def episode_meta(self, i: int) -> dict: ...
-    def load_episode(self, i: int, cameras: Sequence[str] | None = None, images: bool = True) -> Episode: ...
 
 
 @dataclass(frozen=True)
@@ -92,9 +85,9 @@ class BuildConfig:
     def __post_init__(self) -> None:
         for name in ("fragment_length", "stride", "batch_size", "commit_every"):
             if getattr(self, name) < 1:
-                raise ValueError(f"BuildConfig.{name} must be >= 1, got {getattr(self, name)}")
+                raise BankError(f"BuildConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.cameras is not None and len(self.cameras) == 0:
-            raise ValueError("BuildConfig.cameras must name at least one camera, or be None for all")
+            raise BankError("BuildConfig.cameras must name at least one camera, or be None for all")
 
 
 def _json_normal(x: Any) -> Any:

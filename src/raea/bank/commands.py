@@ -8,10 +8,7 @@ raea bank query --bank BANK --text "push the button down from above" --k 4
 
 from __future__ import annotations
 
-import hashlib
 import json
-import sys
-import wave
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -23,14 +20,19 @@ from raea.bank.build import DEFAULT_FRAGMENT_LENGTH, DEFAULT_STRIDE, BuildConfig
 from raea.bank.filters import Filter
 from raea.bank.index import IndexConfig
 from raea.bank.manifest import BankError
-from raea.bank.retriever import Retriever, RetrieverConfig
+from raea.bank.retriever import MAX_K, Retriever, RetrieverConfig
 from raea.bank.store import MemoryBank
 from raea.bank.verify import verify_bank
 
 
+def _folder(flag: str, path: Path) -> None:
+    if not path.is_dir():
+        raise BankError(f"{flag} {str(path)!r} {'is not a folder' if path.exists() else 'does not exist'}")
+
+
 @dataclass(frozen=True)
 class BuildCmd:
-    """Cut episodes of LeRobot datasets into fragments, encode them and write (or append to) a bank."""
+    """Cut episodes of datasets into fragments, encode them and write (or append to) a bank."""
 
     source: Annotated[tuple[Path, ...], tyro.conf.UseAppendAction]
     """Dataset folder (LeRobot v2.1/v3.0); repeat the flag for several."""
@@ -40,10 +42,8 @@ class BuildCmd:
     """Steps per fragment."""
     stride: int = DEFAULT_STRIDE
     """Steps between fragment starts."""
-    cameras: tuple[str, ...] | None = None
-    """Cameras whose keyframes are encoded (default: every camera of the first dataset)."""
-    modalities: str = "text,image"
-    """Modalities fused into the memory vector: text and image (both are always stored as payload)."""
+    cameras: str | None = None
+    """Comma-separated cameras whose keyframes are encoded (default: every camera of the first dataset)."""
     batch_size: int = 64
     """Fragments per encoder batch."""
     commit_every: int = 512
@@ -56,18 +56,33 @@ class BuildCmd:
     """Fused vector size (new banks)."""
     seed: int = 0
     """Projection seed (new banks)."""
-    quiet: bool = False
-    """No progress bar."""
+    progress: bool = True
+    """Show a progress bar."""
 
     def __post_init__(self) -> None:
-        missing = [str(s) for s in self.source if not s.is_dir()]
-        if missing:
-            raise BankError(f"--source folder(s) not found: {missing}")
-        mods = self.modalities.split(",")
-        if sorted(mods) != ["image", "text"]:
-            raise BankError(
-                f"--modalities must be 'text,image' (the fused memory vector), got {self.modalities!r}"
-            )
+        if not self.source:
+            raise BankError("give at least one --source dataset")
+        for src in self.source:
+            _folder("--source", src)
+        if self.out.exists() and not self.out.is_dir():
+            raise BankError(f"--out {str(self.out)!r} exists and is not a folder")
+        for name, value, low, high in (
+            ("--fragment-length", self.fragment_length, 1, 1024),
+            ("--stride", self.stride, 1, 1024),
+            ("--batch-size", self.batch_size, 1, 65_536),
+            ("--commit-every", self.commit_every, 1, 10**7),
+            ("--dim", self.dim, 8, 8192),
+            ("--flat-threshold", self.flat_threshold, 1, 10**9),
+        ):
+            if not low <= value <= high:
+                raise BankError(f"{name} must be in {low}..{high}, got {value}")
+        if self.cameras is not None and not _cameras(self.cameras):
+            raise BankError(f"--cameras names no camera: {self.cameras!r}")
+        IndexConfig(kind=self.index_kind)
+
+
+def _cameras(spec: str | None) -> tuple[str, ...] | None:
+    return None if spec is None else tuple(c.strip() for c in spec.split(",") if c.strip())
 
 
 @dataclass(frozen=True)
@@ -79,6 +94,9 @@ class InfoCmd:
     json: bool = False
     """Print the manifest as JSON."""
 
+    def __post_init__(self) -> None:
+        _folder("--bank", self.bank)
+
 
 @dataclass(frozen=True)
 class VerifyCmd:
@@ -86,8 +104,11 @@ class VerifyCmd:
 
     bank: Path
     """Bank directory."""
-    quiet: bool = False
-    """No progress bar."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def __post_init__(self) -> None:
+        _folder("--bank", self.bank)
 
 
 @dataclass(frozen=True)
@@ -103,62 +124,68 @@ class QueryCmd:
     audio: Path | None = None
     """Spoken instruction, a WAV file (transcribed with whisper, then text-encoded)."""
     k: int = 8
-    """Results."""
+    """Results (at most the bank's size and MAX_K)."""
     no_diversity: bool = False
     """Plain top-k (turn off the diversity rule)."""
     exclude_task: tuple[str, ...] = ()
     """Tasks never to return."""
 
     def __post_init__(self) -> None:
+        _folder("--bank", self.bank)
         if self.text is None and self.image is None and self.audio is None:
             raise BankError("query needs --text, --image or --audio")
+        if self.text is not None and not self.text.strip():
+            raise BankError("--text is empty")
         for flag, p in (("--image", self.image), ("--audio", self.audio)):
             if p is not None and not p.is_file():
                 raise BankError(f"{flag} file not found: {p}")
-        if self.k < 1:
-            raise BankError(f"--k must be >= 1, got {self.k}")
+        if not 1 <= self.k <= MAX_K:
+            raise BankError(f"--k must be in 1..{MAX_K}, got {self.k}")
 
 
-def _load_encoders(encoder_identity: dict[str, Any] | None, dim: int, seed: int) -> Any:
-    from raea.encoders import load_encoders
+def run_build(cmd: BuildCmd) -> int:
+    """The ``raea bank build`` stage: builds, resumes or appends to the bank; prints its counts."""
+    from raea.datasets import open_dataset
 
-    if encoder_identity:
-        dim, seed = int(encoder_identity["dim"]), int(encoder_identity["seed"])
-    return load_encoders(("text", "image"), dim=dim, seed=seed)
-
-
-def _fingerprint(root: Path) -> str:
-    info = root / "meta" / "info.json"
-    return hashlib.sha256(info.read_bytes()).hexdigest()[:16] if info.is_file() else "unknown"
-
-
-def _build(cmd: BuildCmd) -> int:
-    from raea.datasets.lerobot import LeRobotDataset
-
-    datasets = [(str(p.resolve()), LeRobotDataset(p)) for p in cmd.source]
+    datasets = [(str(p.resolve()), open_dataset(p)) for p in cmd.source]
     fps: dict[str, dict] = {}
     for name, ds in datasets:
         fps.setdefault(ds.source, {})[name] = _fingerprint(Path(name))
     existing = (cmd.out / "manifest.json").is_file()
-    identity = json.loads((cmd.out / "manifest.json").read_text())["encoder"] if existing else None
-    encoder = _load_encoders(identity, cmd.dim, cmd.seed)
+    encoder = _encoders(MemoryBank.open(cmd.out).manifest["encoder"] if existing else None, cmd.dim, cmd.seed)
     cfg = BuildConfig(
         fragment_length=cmd.fragment_length,
         stride=cmd.stride,
-        cameras=cmd.cameras,
+        cameras=_cameras(cmd.cameras),
         batch_size=cmd.batch_size,
         commit_every=cmd.commit_every,
         index=IndexConfig(kind=cmd.index_kind, flat_threshold=cmd.flat_threshold),
     )
-    m = build_bank(cmd.out, datasets, encoder, cfg, fingerprints=fps, progress=not cmd.quiet)
+    m = build_bank(cmd.out, datasets, encoder, cfg, fingerprints=fps, progress=cmd.progress)
     c = m["counts"]
     print(
-        f"{cmd.out}: {c['fragments']} fragments from {c['episodes']} episodes, {len(m['tasks'])} tasks, index {m['index']['kind']}"
+        f"{cmd.out}: {c['fragments']} fragments from {c['episodes']} episodes, {len(m['tasks'])} tasks, "
+        f"index {m['index']['kind']}"
     )
     return 0
 
 
-def _info(cmd: InfoCmd) -> int:
+def _encoders(identity: dict | None, dim: int = 512, seed: int = 0) -> Any:
+    """The encoders of a bank's identity, or new ones of ``dim`` and projection ``seed``."""
+    from raea.encoders import encoders_for, load_encoders
+
+    return encoders_for(identity) if identity else load_encoders(("text", "image"), dim=dim, seed=seed)
+
+
+def _fingerprint(root: Path) -> str:
+    import hashlib
+
+    info = root / "meta" / "info.json"
+    return hashlib.sha256(info.read_bytes()).hexdigest()[:16] if info.is_file() else "unknown"
+
+
+def run_info(cmd: InfoCmd) -> int:
+    """The ``raea bank info`` command: prints the manifest (as a summary or as JSON)."""
     bank = MemoryBank.open(cmd.bank)
     m = bank.manifest
     if cmd.json:
@@ -186,8 +213,11 @@ def _info(cmd: InfoCmd) -> int:
     return 0
 
 
-def _verify(cmd: VerifyCmd) -> int:
-    problems = verify_bank(cmd.bank, progress=not cmd.quiet)
+def run_verify(cmd: VerifyCmd) -> int:
+    """The ``raea bank verify`` command: every problem on a line; exit status 1 if there is any."""
+    import sys
+
+    problems = verify_bank(cmd.bank, progress=cmd.progress)
     for p in problems:
         print(f"problem: {p}")
     if problems:
@@ -197,23 +227,9 @@ def _verify(cmd: VerifyCmd) -> int:
     return 0
 
 
-def read_wav(path: Path) -> tuple[int, np.ndarray]:
-    """A PCM WAV file as ``(sample_rate, mono float32 in [-1, 1])``."""
-    try:
-        with wave.open(str(path), "rb") as w:
-            rate, width, channels = w.getframerate(), w.getsampwidth(), w.getnchannels()
-            raw = w.readframes(w.getnframes())
-    except (wave.Error, EOFError) as e:
-        raise BankError(f"--audio {path}: not a PCM WAV file ({e})") from e
-    dtypes = {1: np.uint8, 2: np.int16, 4: np.int32}
-    if width not in dtypes:
-        raise BankError(f"--audio {path}: unsupported sample width {width} bytes")
-    x = np.frombuffer(raw, dtypes[width]).astype(np.float32)
-    x = ((x - 128.0) / 128.0 if width == 1 else x / float(2 ** (8 * width - 1))).astype(np.float32)
-    return rate, x.reshape(-1, channels).mean(axis=1)
-
-
 def _query_features(cmd: QueryCmd, encoder: Any, bank: MemoryBank) -> dict[str, np.ndarray]:
+    from raea.datasets.audio import read_wav
+
     feats: dict[str, np.ndarray] = {}
     text = encoder.encoders["text"]
     if cmd.text is not None:
@@ -228,22 +244,34 @@ def _query_features(cmd: QueryCmd, encoder: Any, bank: MemoryBank) -> dict[str, 
         vec = text.encode([transcript])  # the audio encoder's own path: whisper, then the text encoder
         feats["instr_vec"] = vec if "instr_vec" not in feats else feats["instr_vec"] + vec
     if cmd.image is not None:
-        from PIL import Image
-
-        img = np.asarray(Image.open(cmd.image).convert("RGB"), dtype=np.uint8)
-        shape = (bank.manifest.get("image_shapes") or {}).get(bank.manifest["cameras"][0])
-        if shape and tuple(img.shape[:2]) != tuple(shape):
-            img = np.asarray(
-                Image.fromarray(img).resize((shape[1], shape[0]), Image.Resampling.BILINEAR), np.uint8
-            )
-        feats["obs_vec"] = encoder.encoders["image"].encode(img[None])
+        feats["obs_vec"] = encoder.encoders["image"].encode(_read_image(cmd.image, bank)[None])
     return feats
 
 
-def _query(cmd: QueryCmd) -> int:
+def _read_image(path: Path, bank: MemoryBank) -> np.ndarray:
+    """An image file as uint8 RGB at the bank's keyframe size."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as f:
+            img = np.asarray(f.convert("RGB"), dtype=np.uint8)
+    except (UnidentifiedImageError, OSError) as e:
+        raise BankError(f"--image {path}: not an image file PIL can read ({e})") from e
+    shape = (bank.manifest.get("image_shapes") or {}).get(bank.manifest["cameras"][0])
+    if shape and tuple(img.shape[:2]) != tuple(shape):
+        img = np.asarray(
+            Image.fromarray(img).resize((shape[1], shape[0]), Image.Resampling.BILINEAR), np.uint8
+        )
+    return img
+
+
+def run_query(cmd: QueryCmd) -> int:
+    """The ``raea bank query`` command: prints the retrieved fragments, best first."""
     bank = MemoryBank.open(cmd.bank)
-    encoder = _load_encoders(bank.manifest["encoder"], 0, 0)
-    cfg = RetrieverConfig(k=cmd.k, diversity_threshold=None if cmd.no_diversity else 0.9)
+    encoder = _encoders(bank.manifest["encoder"])
+    cfg = RetrieverConfig(
+        k=min(cmd.k, max(len(bank), 1)), diversity_threshold=None if cmd.no_diversity else 0.9
+    )
     retriever = Retriever(bank, encoder, cfg)
     exclude = Filter(tasks=frozenset(cmd.exclude_task)) if cmd.exclude_task else None
     scores, ids = retriever.retrieve(_query_features(cmd, encoder, bank), exclude=exclude)
@@ -257,18 +285,3 @@ def _query(cmd: QueryCmd) -> int:
             f"{p['episode_id'][r]:<32} {p['start'][r]}"
         )
     return 0
-
-
-def cli(argv: list[str], prog: str) -> int:
-    """Entry point of ``raea bank``; returns the exit status."""
-    commands: dict[str, Any] = {"build": BuildCmd, "info": InfoCmd, "verify": VerifyCmd, "query": QueryCmd}
-    handlers: dict[type, Any] = {BuildCmd: _build, InfoCmd: _info, VerifyCmd: _verify, QueryCmd: _query}
-    try:
-        try:
-            cmd = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog=prog)
-        except SystemExit as e:  # --help (0) or a bad flag / value (2), already printed by tyro
-            return int(e.code or 0) if not isinstance(e.code, str) else 2
-        return int(handlers[type(cmd)](cmd))
-    except (BankError, ValueError) as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return 1

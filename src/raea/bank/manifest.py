@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from raea.atomic import write_bytes_atomic
+from raea.errors import UserError
 
 SCHEMA_VERSION = 1
 FORMAT_NAME = "raea-memory-bank"
@@ -32,7 +33,7 @@ VECTORS = "vectors.npy"
 SEGMENTS_DIR = "segments"
 
 
-class BankError(ValueError):
+class BankError(UserError):
     """A bank directory is missing, corrupt or incompatible; the message names the file and the value."""
 
 

@@ -35,9 +35,12 @@ import numpy as np
 
 from raea.bank.filters import Filter
 from raea.bank.index import EMPTY_SCORE
+from raea.bank.manifest import BankError
 from raea.bank.store import MemoryBank
 
 QUERY_KEYS = ("instr_vec", "obs_vec")
+MAX_K = 1024
+"""The most fragments one query may ask for (a bigger k is a mistake, and costs memory and time)."""
 
 
 @dataclass(frozen=True)
@@ -58,14 +61,14 @@ class RetrieverConfig:
     query_dropout: float = 0.7
 
     def __post_init__(self) -> None:
-        if self.k < 1:
-            raise ValueError(f"RetrieverConfig.k must be >= 1, got {self.k}")
-        if self.overfetch < 1:
-            raise ValueError(f"RetrieverConfig.overfetch must be >= 1, got {self.overfetch}")
+        if not 1 <= self.k <= MAX_K:
+            raise BankError(f"RetrieverConfig.k must be in 1..{MAX_K}, got {self.k}")
+        if not 1 <= self.overfetch <= 64:
+            raise BankError(f"RetrieverConfig.overfetch must be in 1..64, got {self.overfetch}")
         if not 0.0 <= self.query_dropout < 1.0:
-            raise ValueError(f"RetrieverConfig.query_dropout must be in [0, 1), got {self.query_dropout}")
+            raise BankError(f"RetrieverConfig.query_dropout must be in [0, 1), got {self.query_dropout}")
         if self.diversity_threshold is not None and not -1.0 <= self.diversity_threshold <= 1.0:
-            raise ValueError(
+            raise BankError(
                 f"RetrieverConfig.diversity_threshold must be in [-1, 1] or None, got {self.diversity_threshold}"
             )
 
@@ -124,7 +127,7 @@ class Retriever:
         mine = json.loads(json.dumps(encoder.identity(), sort_keys=True))
         theirs = bank.manifest["encoder"]
         if mine != theirs:
-            raise ValueError(
+            raise BankError(
                 f"encoder identity mismatch: the bank at {bank.root} was built with {theirs}, but the query "
                 f"encoder is {mine}; rebuild the bank or load the bank's encoders"
             )

@@ -1,7 +1,7 @@
 """Parquet segments: the memory bank's fragment payloads and metadata (paper §3.1-3.2, m = {i, o, a, p}).
 
 One segment per commit; row ``j`` of a segment is fragment id ``first_id + j``. Parquet segments are the
-lighter alternative to a LanceDB table that DESIGN.md names (LanceDB is not installed here): append-only,
+lighter alternative to a LanceDB table (LanceDB is not a dependency): append-only,
 columnar, readable by any Arrow tool.
 """
 

@@ -150,11 +150,19 @@ class MemoryBank:
         """
         q = np.asarray(queries, dtype=np.float32)
         if q.ndim == 1:
-            raise ValueError(
+            raise BankError(
                 f"queries must be (B, {self.dim}), got a 1-D array of shape {q.shape}; add [None]"
             )
+        if k < 1:
+            raise BankError(f"k must be >= 1, got {k}")
         mask = self.allowed(include, exclude)
-        return vindex.search(self._index, self.vectors, q, k, self.index_config, allowed=mask)
+        found = min(k, max(self._n, 1))  # never ask the index for more rows than the bank holds
+        scores, ids = vindex.search(self._index, self.vectors, q, found, self.index_config, allowed=mask)
+        if found < k:
+            pad = ((0, 0), (0, k - found))
+            scores = np.pad(scores, pad, constant_values=vindex.EMPTY_SCORE)
+            ids = np.pad(ids, pad, constant_values=-1)
+        return scores, ids
 
     def _check_ids(self, ids: np.ndarray) -> np.ndarray:
         ids = np.asarray(ids)

@@ -1,4 +1,4 @@
-"""Baselines trained on the same demonstrations as RAEA (paper §4; DESIGN.md "Baselines on the same data").
+"""Baselines trained on the same demonstrations as RAEA (paper §4).
 
 - :mod:`raea.baselines.mlp`: pretrained-feature MLP policy (R3M-style), ``train_mlp``.
 - :mod:`raea.baselines.vinn`: nearest-neighbour action retrieval (VINN-style), ``build_vinn``.

@@ -10,14 +10,12 @@ Both write a RUN dir that ``raea eval --policy RUN`` rolls out.
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import tyro
-
 from raea.baselines.mlp import MLPConfig, train_mlp
 from raea.baselines.vinn import VINNConfig, build_vinn
+from raea.errors import UserError
 
 
 def _split(spec: str | None) -> list[str] | None:
@@ -44,10 +42,17 @@ class _Data:
     """Show progress bars."""
 
     def __post_init__(self) -> None:
-        if not self.demos.exists():
-            raise FileNotFoundError(f"--demos {str(self.demos)!r} does not exist")
-        if self.demos_per_task is not None and self.demos_per_task < 1:
-            raise ValueError(f"--demos-per-task must be >= 1, got {self.demos_per_task}")
+        if not self.demos.is_dir():
+            raise UserError(
+                f"--demos {str(self.demos)!r} {'is not a folder' if self.demos.exists() else 'does not exist'}"
+            )
+        if self.out.exists() and not self.out.is_dir():
+            raise UserError(f"--out {str(self.out)!r} exists and is not a folder")
+        if self.demos_per_task is not None and not 1 <= self.demos_per_task <= 100_000:
+            raise UserError(f"--demos-per-task must be in 1..100000, got {self.demos_per_task}")
+        for flag, spec in (("--cameras", self.cameras), ("--tasks", self.tasks)):
+            if spec is not None and not _split(spec):
+                raise UserError(f"{flag} names nothing: {spec!r}")
 
 
 @dataclass(frozen=True)
@@ -119,15 +124,8 @@ class VINNCommand(_Data):
         )
 
 
-def cli(argv: list[str], prog: str) -> int:
-    """Entry point of ``raea baseline``."""
-    try:
-        cmd = tyro.extras.subcommand_cli_from_dict(
-            {"mlp": MLPCommand, "vinn": VINNCommand}, args=argv, prog=prog
-        )
-        out = cmd.run()
-    except (ValueError, FileNotFoundError, KeyError) as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return 2
-    print(f"wrote {out} (evaluate with: raea eval --policy {out} --suite metaworld --tasks ...)")
+def run_baseline(cmd: MLPCommand | VINNCommand) -> int:
+    """The ``raea baseline`` stage: trains (MLP) or builds (VINN) the run folder; returns 0."""
+    out = cmd.run()
+    print(f"wrote {out} (evaluate with: raea eval SUITE --policy {out} --tasks ...)")
     return 0

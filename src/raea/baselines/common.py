@@ -1,8 +1,8 @@
-"""Shared pieces of the baseline RUN dirs: the config both write, and re-opening their frozen encoder.
+"""Shared pieces of the baseline run folders: the config both write, and re-opening their frozen encoder.
 
-Paper §4 compares RAEA with pretrained-feature policies (R3M). Our baselines write a RUN dir that
-:func:`raea.eval.policies.load_policy` reads: ``config.json`` (written last, so a RUN dir with a config
-is complete) plus weights.
+Paper §4 compares RAEA with pretrained-feature policies (R3M). Our baselines write a run folder that
+:func:`raea.run.load_policy` reads: ``config.json`` (written last, so a folder with a config is
+complete) plus weights.
 """
 
 from __future__ import annotations
@@ -16,27 +16,35 @@ from typing import Any
 import numpy as np
 
 from raea.baselines.features import DemoFeatures, make_image_encoder
-from raea.eval.policies import CONFIG_NAME, write_run_config
+from raea.errors import UserError
+from raea.run import CONFIG_NAME, RunConfig, RunError, read_run_config, write_run_config
 
 
-def run_config(policy_type: str, demos: str | Path, feats: DemoFeatures, extra: Mapping[str, Any]) -> dict:
+def run_config(
+    policy_type: str, demos: str | Path, feats: DemoFeatures, seed: int, extra: Mapping[str, Any]
+) -> RunConfig:
     """The ``config.json`` of a baseline trained/built on ``feats`` from the dataset ``demos``."""
-    return {
-        "policy_type": policy_type,
-        "method": policy_type,
-        "cameras": list(feats.cameras),
-        "image_size": feats.image_size,
-        "train_tasks": list(feats.tasks),
-        "bank_path": None,
-        "demos_path": str(Path(demos).resolve()),
-        "num_demos": feats.num_demos,
-        "episodes_per_task": dict(feats.episodes_per_task),
-        "encoder_identity": feats.encoder_identity,
-        "action_dim": int(feats.actions.shape[1]),
-        "proprio_dim": int(feats.proprio.shape[1]),
-        "embodiment": feats.embodiment,
-        **extra,
-    }
+    from raea.sim.base import suite_names
+
+    return RunConfig(
+        policy_type,
+        method=policy_type,
+        suite=feats.source if feats.source in suite_names() else None,
+        cameras=tuple(feats.cameras),
+        image_size=feats.image_size,
+        train_tasks=tuple(feats.tasks),
+        num_demos=feats.num_demos,
+        seed=seed,
+        demos_path=Path(demos).resolve(),
+        extra={
+            "episodes_per_task": dict(feats.episodes_per_task),
+            "encoder_identity": feats.encoder_identity,
+            "action_dim": int(feats.actions.shape[1]),
+            "proprio_dim": int(feats.proprio.shape[1]),
+            "embodiment": feats.embodiment,
+            **extra,
+        },
+    )
 
 
 def fingerprint(demos: str | Path, feats: DemoFeatures, params: Mapping[str, Any]) -> str:
@@ -60,43 +68,39 @@ def fingerprint(demos: str | Path, feats: DemoFeatures, params: Mapping[str, Any
 
 def finished_run(out: Path, fp: str) -> bool:
     """True if ``out`` already holds a complete run with fingerprint ``fp``."""
-    path = out / CONFIG_NAME
-    if not path.is_file():
+    if not (out / CONFIG_NAME).is_file():
         return False
     try:
-        return json.loads(path.read_text()).get("build_fingerprint") == fp
-    except json.JSONDecodeError:
+        return read_run_config(out).get("build_fingerprint") == fp
+    except RunError:
         return False
 
 
-def finish_run(out: Path, config: dict) -> Path:
-    """Writes ``config.json`` (atomically, after the weights) and returns the RUN dir."""
+def finish_run(out: Path, config: RunConfig) -> Path:
+    """Writes ``config.json`` (atomically, after the weights) and returns the run folder."""
     write_run_config(out, config)
     return out
 
 
-def load_config(run_dir: Path, policy_type: str) -> dict:
+def load_config(run_dir: Path, policy_type: str) -> RunConfig:
     """Reads a baseline's config.json and checks its ``policy_type``."""
-    path = Path(run_dir) / CONFIG_NAME
-    if not path.is_file():
-        raise FileNotFoundError(f"{policy_type} run {str(run_dir)!r}: no {CONFIG_NAME}")
-    cfg = json.loads(path.read_text())
-    if cfg.get("policy_type") != policy_type:
-        raise ValueError(f"{path}: policy_type is {cfg.get('policy_type')!r}, expected {policy_type!r}")
+    cfg = read_run_config(run_dir)
+    if cfg.policy_type != policy_type:
+        raise RunError(f"{cfg.path}: policy_type is {cfg.policy_type!r}, expected {policy_type!r}")
     return cfg
 
 
 class FrozenImageFeatures:
     """Encodes one observation's cameras with the encoder the run was built with (identity checked)."""
 
-    def __init__(self, cfg: Mapping[str, Any], run_dir: Path) -> None:
-        self.cameras = tuple(cfg["cameras"])
-        self.image_size = int(cfg["image_size"])
+    def __init__(self, cfg: RunConfig) -> None:
+        self.cameras = cfg.cameras
+        self.image_size = cfg.image_size
         self.encoder = make_image_encoder()
-        if self.encoder.identity != cfg["encoder_identity"]:
-            raise ValueError(
-                f"{run_dir}: built with image encoder {cfg['encoder_identity']!r}, but this machine's encoder "
-                f"is {self.encoder.identity!r}; rebuild the run"
+        if self.encoder.identity != cfg.require("encoder_identity"):
+            raise RunError(
+                f"{cfg.path}: built with image encoder {cfg.get('encoder_identity')!r}, but this machine's "
+                f"encoder is {self.encoder.identity!r}; rebuild the run"
             )
 
     def __call__(self, observation: Mapping[str, Any]) -> np.ndarray:
@@ -104,11 +108,11 @@ class FrozenImageFeatures:
         images = observation["images"]
         for c in self.cameras:
             if c not in images:
-                raise KeyError(
+                raise UserError(
                     f"observation lacks camera {c!r} (has {sorted(images)}); the policy needs {list(self.cameras)}"
                 )
             if images[c].shape[0] != self.image_size:
-                raise ValueError(
+                raise UserError(
                     f"camera {c!r} image is {images[c].shape[:2]}, the policy was trained at {self.image_size}²"
                 )
         batch = np.stack([np.asarray(images[c], dtype=np.uint8) for c in self.cameras])  # (C, H, W, 3)

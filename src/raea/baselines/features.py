@@ -9,7 +9,6 @@ baseline (or a second seed) on the same demos re-encodes nothing and an interrup
 
 from __future__ import annotations
 
-import difflib
 import hashlib
 import json
 import os
@@ -23,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from raea.atomic import save_npz_atomic
+from raea.errors import UserError, suggest
 
 
 def encoder_threads() -> int:
@@ -64,6 +64,7 @@ class DemoFeatures:
         episodes_per_task: how many episodes of each task were used.
         encoder_identity: identity string of the encoder that made ``features``.
         embodiment: the embodiment spec (as a dict) of the episodes.
+        source: the dataset's source name (a suite's name for collected demos).
     """
 
     features: np.ndarray
@@ -77,6 +78,7 @@ class DemoFeatures:
     episodes_per_task: dict[str, int]
     encoder_identity: str
     embodiment: dict
+    source: str = ""
 
     @property
     def num_demos(self) -> int | None:
@@ -90,11 +92,11 @@ def _pick(names: Sequence[str] | None, known: Sequence[str], what: str, source: 
         return list(known)
     for n in names:
         if n not in known:
-            close = difflib.get_close_matches(n, list(known), n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ValueError(f"dataset {str(source)!r} has no {what} {n!r} (it has {list(known)}){hint}")
+            raise UserError(
+                f"dataset {str(source)!r} has no {what} {n!r} (it has {list(known)}).{suggest(n, known)}"
+            )
     if not names:
-        raise ValueError(f"choose at least one {what} from {list(known)}")
+        raise UserError(f"choose at least one {what} from {list(known)}")
     return list(names)
 
 
@@ -111,7 +113,7 @@ def select_episodes(
             out.append(i)
     short = {t: n for t, n in taken.items() if demos_per_task is not None and n < demos_per_task}
     if short:
-        raise ValueError(f"asked for {demos_per_task} demos per task but the dataset has only {short}")
+        raise UserError(f"asked for {demos_per_task} demos per task but the dataset has only {short}")
     return out
 
 
@@ -161,7 +163,7 @@ def load_demo_features(
     """Encodes (or loads from the cache) every frame of the selected demo episodes.
 
     Args:
-        demos: a LeRobot dataset folder (:class:`raea.datasets.lerobot.LeRobotDataset`).
+        demos: a dataset folder (:func:`raea.datasets.open_dataset`).
         cameras: cameras to use, in order (default: all of the dataset's).
         tasks: tasks to use (default: all of the dataset's).
         demos_per_task: use the first N episodes of each task (default: all).
@@ -169,16 +171,16 @@ def load_demo_features(
         cache_dir: per-episode feature cache (default :func:`default_feature_cache`).
         progress: show a progress bar.
     """
-    from raea.datasets.lerobot import LeRobotDataset
+    from raea.datasets import open_dataset
 
     root = Path(demos)
-    ds = LeRobotDataset(root)
+    ds = open_dataset(root)
     cams = _pick(cameras, ds.cameras, "camera", root)
     metas = [ds.episode_meta(i) for i in range(len(ds))]
     chosen_tasks = sorted(_pick(tasks, sorted({str(m["task"]) for m in metas}), "task", root))
     indices = select_episodes(metas, chosen_tasks, demos_per_task)
     if not indices:
-        raise ValueError(f"dataset {str(root)!r} has no episodes of tasks {chosen_tasks}")
+        raise UserError(f"dataset {str(root)!r} has no episodes of tasks {chosen_tasks}")
     encoder = encoder if encoder is not None else make_image_encoder()
     cache = Path(cache_dir) if cache_dir is not None else default_feature_cache()
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("f", "p", "a", "t", "e")}
@@ -204,4 +206,5 @@ def load_demo_features(
         counts,
         encoder.identity,
         embodiment,
+        ds.source,
     )

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 from tqdm import tqdm
 
@@ -29,8 +29,9 @@ from raea.baselines.common import (
     run_config,
 )
 from raea.baselines.features import DemoFeatures, load_demo_features
+from raea.errors import UserError
+from raea.run import MODEL_NAME, RunConfig, RunError, read_safetensors
 
-WEIGHTS_NAME = "model.safetensors"
 STAT_KEYS = ("x_mean", "x_std", "a_mean", "a_std")
 STD_FLOOR = 1e-3
 
@@ -65,9 +66,9 @@ class MLPConfig:
     def __post_init__(self) -> None:
         for name in ("hidden", "layers", "steps", "batch_size", "threads"):
             if getattr(self, name) < 1:
-                raise ValueError(f"MLPConfig.{name} must be >= 1, got {getattr(self, name)}")
+                raise UserError(f"MLPConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.lr <= 0 or self.weight_decay < 0:
-            raise ValueError(
+            raise UserError(
                 f"need lr > 0 and weight_decay >= 0, got lr={self.lr}, weight_decay={self.weight_decay}"
             )
 
@@ -192,37 +193,40 @@ def train_mlp(
         return out
     net, stats, loss = fit_mlp(feats, config, progress)
     out.mkdir(parents=True, exist_ok=True)
-    _save_weights(out / WEIGHTS_NAME, net, stats)
-    extra = {
-        "seed": config.seed,
-        "mlp": asdict(config),
-        "final_loss": loss,
-        "frames": len(feats.actions),
-        "build_fingerprint": fp,
-    }
-    return finish_run(out, run_config("mlp", demos, feats, extra))
+    _save_weights(out / MODEL_NAME, net, stats)
+    extra = {"mlp": asdict(config), "final_loss": loss, "frames": len(feats.actions), "build_fingerprint": fp}
+    return finish_run(out, run_config("mlp", demos, feats, config.seed, extra))
 
 
 class MLPPolicy:
-    """The trained MLP baseline behind the evaluation :class:`~raea.eval.policies.Policy` contract."""
+    """The trained MLP baseline behind the :class:`~raea.run.Policy` contract."""
 
-    def __init__(self, net: MLPNet, stats: dict[str, np.ndarray], cfg: dict, run_dir: Path) -> None:
+    def __init__(self, net: MLPNet, stats: dict[str, np.ndarray], cfg: RunConfig) -> None:
         self.net, self.stats, self.cfg = net.eval(), stats, cfg
-        self.tasks = tuple(cfg["train_tasks"])
-        self.use_proprio = bool(cfg["mlp"]["use_proprio"])
-        self.features = FrozenImageFeatures(cfg, run_dir)
+        self.tasks = cfg.train_tasks
+        self.use_proprio = bool(cfg.require("mlp")["use_proprio"])
+        self.features = FrozenImageFeatures(cfg)
 
     @classmethod
     def from_pretrained(cls, run_dir: str | Path) -> MLPPolicy:
-        """Loads a RUN dir written by :func:`train_mlp`."""
-        run_dir = Path(run_dir)
-        cfg = load_config(run_dir, "mlp")
-        tensors = load_file(str(run_dir / WEIGHTS_NAME))
+        """Loads a run folder written by :func:`train_mlp`."""
+        return cls.from_run(load_config(Path(run_dir), "mlp"))
+
+    @classmethod
+    def from_run(cls, cfg: RunConfig) -> MLPPolicy:
+        """Loads the MLP of a run (:func:`raea.run.load_policy` calls this)."""
+        path = (cfg.run_dir or Path(".")) / MODEL_NAME
+        tensors = read_safetensors(path)
+        missing = [f"stats.{k}" for k in STAT_KEYS if f"stats.{k}" not in tensors]
+        if missing:
+            raise RunError(f"{path}: lacks the tensors {missing}")
         stats = {k: tensors[f"stats.{k}"].numpy() for k in STAT_KEYS}
-        mc = cfg["mlp"]
+        mc = cfg.require("mlp")
         net = MLPNet(len(stats["x_mean"]), len(stats["a_mean"]), int(mc["hidden"]), int(mc["layers"]))
-        net.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")})
-        return cls(net, stats, cfg, run_dir)
+        from raea.run import load_state_dict_checked
+
+        load_state_dict_checked(net, path, {k[4:]: v for k, v in tensors.items() if k.startswith("net.")})
+        return cls(net, stats, cfg)
 
     def reset(self) -> None:
         """The MLP is memoryless; nothing to clear."""
@@ -231,7 +235,7 @@ class MLPPolicy:
         if len(self.tasks) <= 1:
             return 0
         if task not in self.tasks:
-            raise ValueError(f"MLP policy was trained on tasks {list(self.tasks)}, not {task!r}")
+            raise UserError(f"MLP policy was trained on tasks {list(self.tasks)}, not {task!r}")
         return self.tasks.index(task)
 
     def select_action(self, observation: dict) -> np.ndarray:

@@ -8,6 +8,7 @@ demos cover several tasks, neighbours are drawn from the frames of the observati
 
 from __future__ import annotations
 
+import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,8 @@ from raea.baselines.common import (
     run_config,
 )
 from raea.baselines.features import load_demo_features
+from raea.errors import UserError
+from raea.run import RunConfig, RunError
 
 MEMORY_NAME = "vinn.npz"
 
@@ -42,9 +45,9 @@ class VINNConfig:
 
     def __post_init__(self) -> None:
         if self.k < 1:
-            raise ValueError(f"VINNConfig.k must be >= 1, got {self.k}")
+            raise UserError(f"VINNConfig.k must be >= 1, got {self.k}")
         if self.temperature <= 0:
-            raise ValueError(f"VINNConfig.temperature must be > 0, got {self.temperature}")
+            raise UserError(f"VINNConfig.temperature must be > 0, got {self.temperature}")
 
 
 def knn_action(
@@ -115,29 +118,38 @@ def build_vinn(
     save_npz_atomic(
         out / MEMORY_NAME, features=feats.features, actions=feats.actions, task_index=feats.task_index
     )
-    extra = {"seed": seed, "vinn": asdict(config), "frames": len(feats.actions), "build_fingerprint": fp}
-    return finish_run(out, run_config("vinn", demos, feats, extra))
+    extra = {"vinn": asdict(config), "frames": len(feats.actions), "build_fingerprint": fp}
+    return finish_run(out, run_config("vinn", demos, feats, seed, extra))
 
 
 class VINNPolicy:
-    """Nearest-neighbour action retrieval behind the evaluation :class:`~raea.eval.policies.Policy` contract."""
+    """Nearest-neighbour action retrieval behind the :class:`~raea.run.Policy` contract."""
 
-    def __init__(self, memory: dict[str, np.ndarray], cfg: dict, run_dir: Path) -> None:
+    def __init__(self, memory: dict[str, np.ndarray], cfg: RunConfig) -> None:
         self.cfg = cfg
-        self.config = VINNConfig(**cfg["vinn"])
-        self.tasks = tuple(cfg["train_tasks"])
+        self.config = VINNConfig(**cfg.require("vinn"))
+        self.tasks = cfg.train_tasks
         self.features, self.actions = memory["features"], memory["actions"]
         self.by_task = {t: np.flatnonzero(memory["task_index"] == i) for i, t in enumerate(self.tasks)}
-        self.embed = FrozenImageFeatures(cfg, run_dir)
+        self.embed = FrozenImageFeatures(cfg)
 
     @classmethod
     def from_pretrained(cls, run_dir: str | Path) -> VINNPolicy:
-        """Loads a RUN dir written by :func:`build_vinn`."""
-        run_dir = Path(run_dir)
-        cfg = load_config(run_dir, "vinn")
-        with np.load(run_dir / MEMORY_NAME) as z:
-            memory = {k: z[k] for k in ("features", "actions", "task_index")}
-        return cls(memory, cfg, run_dir)
+        """Loads a run folder written by :func:`build_vinn`."""
+        return cls.from_run(load_config(Path(run_dir), "vinn"))
+
+    @classmethod
+    def from_run(cls, cfg: RunConfig) -> VINNPolicy:
+        """Loads the VINN memory of a run (:func:`raea.run.load_policy` calls this)."""
+        path = (cfg.run_dir or Path(".")) / MEMORY_NAME
+        if not path.is_file():
+            raise RunError(f"VINN run {str(cfg.run_dir)!r} has no {MEMORY_NAME}")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                memory = {k: z[k] for k in ("features", "actions", "task_index")}
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
+            raise RunError(f"{path}: unreadable VINN memory (truncated or corrupt?): {e}") from e
+        return cls(memory, cfg)
 
     def reset(self) -> None:
         """VINN is memoryless between steps; nothing to clear."""

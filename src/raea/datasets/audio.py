@@ -50,24 +50,35 @@ def _chunks(raw: bytes, path: Path) -> dict[bytes, bytes]:
 
 
 def read_wav(path: Path) -> tuple[int, np.ndarray]:
-    """Reads a mono WAV (float32 or 16-bit PCM) as (sample rate, float32 waveform in [-1, 1]).
+    """Reads a WAV file (32-bit float, or 8-, 16- or 32-bit PCM; several channels are averaged) as
+    (sample rate, mono float32 waveform in [-1, 1]).
 
     Raises:
-        DatasetError: missing file, not a WAV, or an unsupported encoding.
+        DatasetError: missing file, not a WAV, or an unsupported encoding (each named).
     """
+    path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: audio file not found")
     chunks = _chunks(path.read_bytes(), path)
-    if b"fmt " not in chunks or b"data" not in chunks:
-        raise DatasetError(f"{path}: WAV without 'fmt ' or 'data' chunk (found {sorted(chunks)})")
+    if b"fmt " not in chunks or b"data" not in chunks or len(chunks[b"fmt "]) < 16:
+        raise DatasetError(f"{path}: WAV without a valid 'fmt ' or 'data' chunk (found {sorted(chunks)})")
     tag, channels, rate, _, _, bits = struct.unpack("<HHIIHH", chunks[b"fmt "][:16])
     data = chunks[b"data"]
-    if channels != 1:
-        raise DatasetError(f"{path}: expected mono audio, got {channels} channels")
+    if channels < 1 or rate < 1:
+        raise DatasetError(f"{path}: WAV with {channels} channels at {rate} Hz")
+    pcm: dict[int, tuple[str, float, float]] = {
+        8: ("u1", 128.0, 128.0),
+        16: ("<i2", 0.0, 32768.0),
+        32: ("<i4", 0.0, 2147483648.0),
+    }
     if tag == _FLOAT and bits == 32:
         wave = np.frombuffer(data[: len(data) // 4 * 4], dtype="<f4").astype(np.float32)
-    elif tag == _PCM and bits == 16:
-        wave = np.frombuffer(data[: len(data) // 2 * 2], dtype="<i2").astype(np.float32) / 32768.0
+    elif tag == _PCM and bits in pcm:
+        dtype, offset, scale = pcm[bits]
+        width = bits // 8
+        raw = np.frombuffer(data[: len(data) // width * width], dtype=dtype).astype(np.float64)
+        wave = ((raw - offset) / scale).astype(np.float32)
     else:
         raise DatasetError(f"{path}: unsupported WAV encoding (format tag {tag}, {bits} bits)")
-    return int(rate), wave
+    frames = len(wave) // channels
+    return int(rate), wave[: frames * channels].reshape(frames, channels).mean(axis=1).astype(np.float32)

@@ -14,13 +14,13 @@ from typing import Annotated
 
 import tyro
 
+from raea.datasets import open_dataset
 from raea.datasets.format import DatasetError
-from raea.datasets.reader import LeRobotDataset
 from raea.datasets.verify import summary, verify_dataset
 
 
 @dataclass(frozen=True)
-class InfoCfg:
+class InfoCmd:
     """Print a dataset's version, fps, episodes, frames, tasks, cameras and features."""
 
     root: Annotated[Path, tyro.conf.Positional]
@@ -30,25 +30,28 @@ class InfoCfg:
 
     def __post_init__(self) -> None:
         if not self.root.is_dir():
-            raise DatasetError(f"dataset folder not found: {self.root}")
+            what = "is a file, not a dataset folder" if self.root.exists() else "does not exist"
+            raise DatasetError(f"dataset folder {str(self.root)!r} {what}")
 
 
 @dataclass(frozen=True)
-class VerifyCfg:
+class VerifyCmd:
     """Check every file of a dataset (metadata, data parquet, every video frame, audio)."""
 
     root: Annotated[Path, tyro.conf.Positional]
     """Dataset folder (holding meta/info.json)."""
-    quiet: bool = False
-    """No progress bar."""
+    progress: bool = True
+    """Show a progress bar."""
 
     def __post_init__(self) -> None:
         if not self.root.is_dir():
-            raise DatasetError(f"dataset folder not found: {self.root}")
+            what = "is a file, not a dataset folder" if self.root.exists() else "does not exist"
+            raise DatasetError(f"dataset folder {str(self.root)!r} {what}")
 
 
-def _info(cfg: InfoCfg) -> int:
-    s = summary(LeRobotDataset(cfg.root))
+def run_info(cfg: InfoCmd) -> int:
+    """The ``raea data info`` command."""
+    s = summary(open_dataset(cfg.root))
     if cfg.json:
         print(json.dumps(s, indent=2))
         return 0
@@ -67,8 +70,9 @@ def _info(cfg: InfoCfg) -> int:
     return 0
 
 
-def _verify(cfg: VerifyCfg) -> int:
-    problems = verify_dataset(cfg.root, progress=not cfg.quiet)
+def run_verify(cfg: VerifyCmd) -> int:
+    """The ``raea data verify`` command: every problem on a line; exit status 1 if there is any."""
+    problems = verify_dataset(cfg.root, progress=cfg.progress)
     for p in problems:
         print(f"problem: {p}")
     if problems:
@@ -76,18 +80,3 @@ def _verify(cfg: VerifyCfg) -> int:
         return 1
     print(f"{cfg.root}: OK")
     return 0
-
-
-def cli(argv: list[str], prog: str) -> int:
-    """Entry point of ``raea data``; returns the exit status."""
-    try:
-        cfg = tyro.extras.subcommand_cli_from_dict(
-            {"info": InfoCfg, "verify": VerifyCfg}, args=argv, prog=prog
-        )
-        if isinstance(cfg, InfoCfg):
-            return _info(cfg)
-        assert isinstance(cfg, VerifyCfg)
-        return _verify(cfg)
-    except DatasetError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return 1

@@ -1,14 +1,35 @@
-"""LeRobot on-disk layout: paths, feature dicts, atomic JSON/parquet writes and checked reads.
+"""The LeRobot on-disk layout: paths, feature dicts, atomic JSON/parquet writes and checked reads (paper
+§3.2: the memory bank is built from episodes stored in this layout). Nothing here knows about
+:class:`raea.schema.Episode`.
 
-Shared by the episode store's writer and reader (paper §3.2: the policy memory bank is built from
-episodes stored in this layout). Nothing here knows about :class:`raea.schema.Episode`.
+raea writes LeRobot **v3.0** and reads **v3.0** and **v2.1**, so that a user's LeRobot dataset opens in
+raea and ours opens in LeRobot. The files, as LeRobot 0.4 lays them out::
+
+    meta/info.json                  codebase_version "v3.0", fps, robot_type, totals, path templates,
+                                    features {name: {dtype, shape, names[, info]}}
+    meta/stats.json                 per feature: min, max, mean, std, count, q01, q10, q50, q90, q99
+    meta/tasks.parquet              task strings (pandas index "task") -> task_index
+    meta/episodes/chunk-CCC/file-FFF.parquet   one row per episode: tasks, length, file indices,
+                                    dataset_from/to_index, videos/<key>/{..., from/to_timestamp},
+                                    stats/<feature>/<stat>, and raea's extra columns raea/...
+    data/chunk-CCC/file-FFF.parquet one row per frame: action, observation.state, ..., timestamp,
+                                    frame_index, episode_index, index, task_index
+    videos/<key>/chunk-CCC/file-FFF.mp4        camera streams
+
+raea's additions stay inside what the format allows: extra numeric features (depth, point cloud,
+environment state) in the data files, extra ``raea/...`` columns in ``meta/episodes``,
+``meta/raea.json`` (embodiment, fingerprint, what was stored) and WAV files in ``meta/raea/audio/``.
+See :mod:`raea.datasets.layout` for the field mapping, :mod:`raea.datasets.video` for the codec
+(lossless H.264 RGB, chosen by measurement) and :mod:`raea.datasets.writer` for crash safety.
+
+Round trip: actions, proprio, depth, point clouds, environment state and audio are bit-exact; video
+frames are bit-exact (lossless codec).
 """
 
 from __future__ import annotations
 
-import difflib
 import json
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -16,9 +37,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from raea.atomic import atomic_path, write_json_atomic
+from raea.errors import UserError, suggest  # noqa: F401  (re-exported for the reader)
 
 
-class DatasetError(ValueError):
+class DatasetError(UserError):
     """A dataset folder is missing, corrupt or does not match; the message names the file and value."""
 
 
@@ -61,12 +83,6 @@ DEFAULT_FEATURES: dict[str, dict[str, Any]] = {
 def chunk_file(n: int) -> tuple[int, int]:
     """The (chunk_index, file_index) of the ``n``-th file of a kind (``CHUNKS_SIZE`` files per chunk)."""
     return n // CHUNKS_SIZE, n % CHUNKS_SIZE
-
-
-def suggest(name: str, choices: Iterable[str]) -> str:
-    """A " Did you mean ...?" hint for an unknown name, or ``""``."""
-    close = difflib.get_close_matches(name, list(choices), n=1)
-    return f" Did you mean {close[0]!r}?" if close else ""
 
 
 # ----------------------------------------------------------------------------------------- atomic writes

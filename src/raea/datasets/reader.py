@@ -27,6 +27,11 @@ from raea.datasets.video import decode_video
 from raea.schema import EmbodimentSpec, Episode, SchemaError
 
 
+def is_lerobot(root: Path) -> bool:
+    """Whether ``root`` looks like a LeRobot dataset (it has ``meta/info.json``)."""
+    return (Path(root) / fmt.INFO_PATH).is_file()
+
+
 class LeRobotDataset:
     """A LeRobot dataset folder (v3.0 or v2.1) as a random-access sequence of :class:`Episode`.
 

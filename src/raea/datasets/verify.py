@@ -21,12 +21,12 @@ from raea.datasets.reader import LeRobotDataset
 from raea.schema import MAX_DIM, EmbodimentSpec
 
 
-def summary(ds: LeRobotDataset) -> dict[str, Any]:
+def summary(ds: Any) -> dict[str, Any]:
     """What ``raea data info`` prints: version, fps, counts, tasks, cameras and features."""
     lengths = ds.lengths
     return {
         "root": str(ds.root),
-        "version": ds.version,
+        "version": getattr(ds, "version", "unknown"),
         "fps": ds.fps,
         "robot_type": ds.robot_type,
         "source": ds.source,

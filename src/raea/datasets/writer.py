@@ -1,7 +1,7 @@
 """Writing episodes as a LeRobot v3.0 dataset, one durable episode at a time (paper §3.2, the memory
 bank's source data; §4, the demonstrations).
 
-Layout (see :mod:`raea.datasets.lerobot` for the whole format): episode ``n`` gets its own data file
+Layout (see :mod:`raea.datasets.format` for the whole format): episode ``n`` gets its own data file
 ``data/chunk-{n//1000:03d}/file-{n%1000:03d}.parquet`` and, per camera, its own mp4 at the same chunk
 and file index; rows of ``meta/episodes`` are grouped :data:`EPISODES_PER_META_FILE` to a file.
 

@@ -12,7 +12,13 @@ Example:
 
 from raea.encoders.audio import AudioConfig, AudioEncoder
 from raea.encoders.base import MODALITIES, Encoder, EncoderError, default_cache_dir, l2_normalize
-from raea.encoders.fusion import MultiModalEncoder, identity_digest, load_encoders, projection_matrix
+from raea.encoders.fusion import (
+    MultiModalEncoder,
+    encoders_for,
+    identity_digest,
+    load_encoders,
+    projection_matrix,
+)
 from raea.encoders.image import ImageConfig, ImageEncoder
 from raea.encoders.pointcloud import PointCloudConfig, PointCloudEncoder
 from raea.encoders.text import TextConfig, TextEncoder
@@ -34,6 +40,7 @@ __all__ = [
     "VideoConfig",
     "VideoEncoder",
     "default_cache_dir",
+    "encoders_for",
     "identity_digest",
     "l2_normalize",
     "load_encoders",

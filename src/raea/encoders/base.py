@@ -17,6 +17,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from raea.errors import UserError
+
 MODALITIES: tuple[str, ...] = ("text", "audio", "image", "video", "pointcloud")
 """Every modality an encoder can serve."""
 
@@ -24,7 +26,7 @@ TORCH_THREADS = 2
 """Threads for torch and onnxruntime (the project's machines have two cores)."""
 
 
-class EncoderError(ValueError):
+class EncoderError(UserError):
     """A user-facing encoder problem (bad input, unknown name, missing model); the message names the value."""
 
 

@@ -193,6 +193,7 @@ def load_encoders(
     dim: int = 512,
     seed: int = 0,
     cache_dir: Path | None = None,
+    pointcloud_bounds: Any = None,
 ) -> MultiModalEncoder:
     """Builds the default frozen encoders for ``modalities`` and their fusion.
 
@@ -204,16 +205,20 @@ def load_encoders(
         dim: the fused vector size.
         seed: seeds the projections.
         cache_dir: where the ONNX exports are cached (default ``$RAEA_CACHE`` or ``~/.cache/raea``).
+        pointcloud_bounds: the workspace box of the ``"pointcloud"`` encoder (a suite's
+            ``pointcloud_bounds``); required with that modality.
     """
     from raea.encoders.audio import AudioEncoder
     from raea.encoders.image import ImageConfig, ImageEncoder
-    from raea.encoders.pointcloud import PointCloudEncoder
+    from raea.encoders.pointcloud import PointCloudConfig, PointCloudEncoder
     from raea.encoders.text import TextEncoder
     from raea.encoders.video import VideoEncoder
 
     wanted = [check_modality(m) for m in modalities]
     if not wanted:
         raise EncoderError("load_encoders needs at least one modality")
+    if "pointcloud" in wanted and pointcloud_bounds is None:
+        raise EncoderError("the pointcloud encoder needs pointcloud_bounds (the suite's workspace box)")
     needs_text = {"text", "audio"} & set(wanted)
     needs_image = {"image", "video", "pointcloud"} & set(wanted)
     text = TextEncoder() if needs_text else None
@@ -223,6 +228,29 @@ def load_encoders(
         "audio": lambda: AudioEncoder(text),  # type: ignore[arg-type]
         "image": lambda: image,
         "video": lambda: VideoEncoder(image),  # type: ignore[arg-type]
-        "pointcloud": lambda: PointCloudEncoder(image),  # type: ignore[arg-type]
+        "pointcloud": lambda: PointCloudEncoder(image, PointCloudConfig(pointcloud_bounds)),  # type: ignore[arg-type]
     }
     return MultiModalEncoder({m: makers[m]() for m in dict.fromkeys(wanted)}, dim=dim, seed=seed)
+
+
+def encoders_for(identity: Mapping[str, Any] | None) -> MultiModalEncoder:
+    """The default text and image encoders with the fusion of ``identity`` (a bank's or a run's encoder
+    identity: its ``dim`` and projection ``seed``); the defaults (512, 0) for ``None``.
+
+    Raises:
+        EncoderError: the encoders on this machine do not give that identity (other weights or versions).
+    """
+    if not identity:
+        return load_encoders(("text", "image"))
+    try:
+        dim, seed = int(identity["dim"]), int(identity["seed"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise EncoderError(f"malformed encoder identity {dict(identity)!r}: {e}") from e
+    encoder = load_encoders(("text", "image"), dim=dim, seed=seed)
+    mine = json.loads(json.dumps(encoder.identity(), sort_keys=True))
+    if mine != json.loads(json.dumps(dict(identity), sort_keys=True)):
+        raise EncoderError(
+            f"this machine's encoders give identity {mine}, not the recorded {dict(identity)}; the bank or run "
+            "was built with other encoder weights or versions"
+        )
+    return encoder

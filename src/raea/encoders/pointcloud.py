@@ -21,11 +21,8 @@ import numpy as np
 from raea.encoders.base import Encoder, EncoderError, l2_normalize
 from raea.encoders.image import MIN_SIDE
 
-METAWORLD_BOUNDS: tuple[tuple[float, float, float], tuple[float, float, float]] = (
-    (-0.6, 0.2, -0.05),
-    (0.6, 1.1, 0.55),
-)
-"""World-frame box around Meta-World's table top and the reach of its Sawyer arm (metres)."""
+Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
+"""``((xmin, ymin, zmin), (xmax, ymax, zmax))`` in metres, world frame."""
 
 VIEWS: dict[str, tuple[int, int, int]] = {
     # view -> (image row axis, image column axis, depth axis); depth axis points towards the camera.
@@ -40,13 +37,14 @@ class PointCloudConfig:
     """How clouds are rendered.
 
     Attributes:
-        bounds: ``((xmin, ymin, zmin), (xmax, ymax, zmax))`` workspace box; points outside are dropped.
+        bounds: ``((xmin, ymin, zmin), (xmax, ymax, zmax))`` workspace box; points outside are dropped (a
+            suite's ``SuiteSpec.pointcloud_bounds``).
         resolution: side of each square depth image (128 gives a 4x4 feature map).
         splat: each point paints a ``(2 * splat + 1)`` pixel square.
         views: which of ``"top"``, ``"front"``, ``"side"`` to render.
     """
 
-    bounds: tuple[tuple[float, float, float], tuple[float, float, float]] = METAWORLD_BOUNDS
+    bounds: Bounds
     resolution: int = 128
     splat: int = 1
     views: tuple[str, ...] = ("top", "front", "side")
@@ -128,8 +126,8 @@ class PointCloudEncoder:
 
     modality = "pointcloud"
 
-    def __init__(self, image: Encoder, config: PointCloudConfig | None = None) -> None:
-        self.config = config or PointCloudConfig()
+    def __init__(self, image: Encoder, config: PointCloudConfig) -> None:
+        self.config = config
         self.image = image
         self.dim = image.dim
         c = self.config

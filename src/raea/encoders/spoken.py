@@ -15,8 +15,21 @@ from typing import Any
 
 import numpy as np
 
+from raea.errors import suggest
+
 INSTRUCTION_MODES: tuple[str, ...] = ("text", "audio", "text+audio")
 """How an instruction string becomes the instruction vector (``raea train --instruction``)."""
+
+
+def check_instruction_mode(mode: str, name: str = "instruction modality") -> str:
+    """``mode`` if it is one of :data:`INSTRUCTION_MODES`, else a :class:`~raea.encoders.EncoderError`."""
+    if mode not in INSTRUCTION_MODES:
+        from raea.encoders.base import EncoderError
+
+        raise EncoderError(
+            f"{name} must be one of {list(INSTRUCTION_MODES)}, got {mode!r}.{suggest(mode, INSTRUCTION_MODES)}"
+        )
+    return mode
 
 
 class InstructionEncoder:
@@ -34,8 +47,7 @@ class InstructionEncoder:
     """
 
     def __init__(self, mode: str, text: Any, audio: Any | None = None, speak: Any | None = None) -> None:
-        if mode not in INSTRUCTION_MODES:
-            raise ValueError(f"instruction modality must be one of {list(INSTRUCTION_MODES)}, got {mode!r}")
+        check_instruction_mode(mode)
         self.mode, self.text = mode, text
         self._audio, self._speak = audio, speak
         self._cache: dict[str, np.ndarray] = {}

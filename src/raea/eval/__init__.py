@@ -2,7 +2,8 @@
 
 ``raea eval`` (:mod:`raea.eval.commands`) rolls policies out; :mod:`raea.eval.rollout` runs them on a
 process pool; :mod:`raea.eval.cells` stores each finished cell; :mod:`raea.eval.stats` aggregates;
-:mod:`raea.eval.policies` holds the policy contract, ``load_policy`` and the leakage guard.
+:mod:`raea.eval.leakage` is the leakage guard; :mod:`raea.eval.reference` holds the scripted-expert and
+random reference policies; :mod:`raea.eval.report` and :mod:`raea.eval.reproduce` make the paper's report.
 """
 
 from raea.eval.cells import (
@@ -15,23 +16,12 @@ from raea.eval.cells import (
     load_cells,
     save_cell,
 )
-from raea.eval.policies import (
-    POLICY_TYPES,
-    ExpertPolicy,
-    LeakageError,
-    Policy,
-    RandomPolicy,
-    RunConfig,
-    check_leakage,
-    load_policy,
-    policy_checksum,
-    read_run_config,
-    write_run_config,
-)
+from raea.eval.leakage import LeakageError, check_leakage
+from raea.eval.reference import ExpertPolicy, RandomPolicy
 from raea.eval.rollout import (
     EvalRun,
-    eval_env_seed,
     evaluate_policy,
+    evaluate_runs,
     rollout_from_seeds,
     run_episode,
     validation_seeds,
@@ -53,7 +43,6 @@ from raea.eval.stats import (
 )
 
 __all__ = [
-    "POLICY_TYPES",
     "CellKey",
     "CellParams",
     "CellResult",
@@ -62,27 +51,22 @@ __all__ = [
     "ExpertPolicy",
     "LeakageError",
     "Outcome",
-    "Policy",
     "RandomPolicy",
     "RolloutRecord",
-    "RunConfig",
     "Spread",
     "Summary",
     "cell_path",
     "check_leakage",
     "compare",
     "difference_interval",
-    "eval_env_seed",
     "evaluate_policy",
+    "evaluate_runs",
     "format_comparison",
     "format_table",
     "load_cell",
     "load_cells",
-    "load_policy",
     "mcnemar_exact",
     "paired_difference_interval",
-    "policy_checksum",
-    "read_run_config",
     "rollout_from_seeds",
     "run_episode",
     "save_cell",
@@ -90,5 +74,4 @@ __all__ = [
     "summarise",
     "validation_seeds",
     "wilson_interval",
-    "write_run_config",
 ]

@@ -1,8 +1,8 @@
-"""``raea eval``: roll trained policies out in Meta-World and print success rates (paper §4, Fig. 6).
+"""``raea eval SUITE``: roll trained policies out in a simulator and print success rates (paper §4, Fig. 6).
 
 Example::
 
-    raea eval --policy RUN --suite metaworld --tasks drawer-open-v3 --rollouts 2 --seeds 0
+    raea eval metaworld --policy RUN --tasks drawer-open-v3 --rollouts 2 --seeds 0
 
 Each ``--policy`` RUN is evaluated on every task; finished cells land in ``--out`` and are reused when the
 command is run again with the same parameters. Per task and overall, it prints the pooled success rate
@@ -11,7 +11,6 @@ with a 95% Wilson interval, and the mean and spread over the policies' training 
 
 from __future__ import annotations
 
-import difflib
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -20,11 +19,13 @@ from typing import Annotated
 
 import tyro
 
+from raea.errors import UserError
 from raea.eval.cells import CellResult
 from raea.eval.stats import Comparison, compare, format_comparison, format_table, summarise
+from raea.sim.base import SEED_STRIDE, get_suite
 
-SUITES = ("metaworld",)
-DEFAULT_TASKS = {"metaworld": "r3m5"}
+MAX_SEED_INDICES = 1000
+"""Evaluation seed indices one command may name."""
 
 
 def parse_seeds(spec: str) -> tuple[int, ...]:
@@ -36,75 +37,89 @@ def parse_seeds(spec: str) -> tuple[int, ...]:
         try:
             if "-" in part[1:]:
                 lo, hi = part.split("-", 1)
+                if int(hi) - int(lo) >= MAX_SEED_INDICES:
+                    raise UserError(f"--seeds range {part!r} names more than {MAX_SEED_INDICES} seed indices")
                 seeds += range(int(lo), int(hi) + 1)
             else:
                 seeds.append(int(part))
         except ValueError:
-            raise ValueError(f"--seeds: cannot parse {part!r} in {spec!r}; use e.g. 0,1,2 or 0-4") from None
-    if not seeds or any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
-        raise ValueError(f"--seeds must name distinct non-negative evaluation seed indices, got {spec!r}")
+            raise UserError(f"--seeds: cannot parse {part!r} in {spec!r}; use e.g. 0,1,2 or 0-4") from None
+    if (
+        not seeds
+        or any(s < 0 for s in seeds)
+        or len(set(seeds)) != len(seeds)
+        or len(seeds) > MAX_SEED_INDICES
+    ):
+        raise UserError(
+            f"--seeds must name 1..{MAX_SEED_INDICES} distinct non-negative evaluation seed indices, got {spec!r}"
+        )
     return tuple(seeds)
 
 
 @dataclass(frozen=True)
-class EvalConfig:
+class EvalCmd:
     """Evaluate policies by rolling them out in the simulator.
 
     Attributes:
-        policy: RUN directory of a policy (config.json + weights); repeat the flag for several.
-        suite: benchmark suite.
-        tasks: comma-separated tasks or a suite name ("r3m5", "all"); default: the suite's evaluation tasks.
+        suite: the simulator (``metaworld``).
+        policy: run folder of a policy (config.json + weights); repeat the flag for several.
+        tasks: comma-separated tasks or task sets (``r3m5``, ``all``); default: the suite's evaluation tasks.
         rollouts: rollouts per evaluation seed index.
-        seeds: evaluation seed indices, e.g. "0,1,2" or "0-4" (env seeds are EVAL_SEED_BASE + offsets).
+        seeds: evaluation seed indices, e.g. "0,1,2" or "0-4" (env seeds are the suite's eval_seed_base + offsets).
         out: output folder for cell JSONs and videos.
         videos: rollouts per cell saved as mp4.
         workers: processes running rollouts, shared by every policy (each worker loads a policy once).
-        max_steps: step limit per rollout.
+        max_steps: step limit per rollout (default: the suite's).
         progress: show progress bars.
     """
 
+    suite: Annotated[str, tyro.conf.Positional]
     policy: Annotated[tuple[str, ...], tyro.conf.UseAppendAction]
-    suite: str = "metaworld"
     tasks: str | None = None
     rollouts: int = 30
     seeds: str = "0"
     out: Path = Path("runs/eval")
     videos: int = 2
     workers: int = 2
-    max_steps: int = 500
+    max_steps: int | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:
+        spec = get_suite(self.suite)
         if not self.policy:
-            raise ValueError("give at least one --policy RUN")
-        if self.suite not in SUITES:
-            close = difflib.get_close_matches(self.suite, SUITES, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ValueError(f"unknown --suite {self.suite!r} (known: {', '.join(SUITES)}){hint}")
-        if self.rollouts < 1:
-            raise ValueError(f"--rollouts must be >= 1, got {self.rollouts}")
-        if not 1 <= self.max_steps <= 500:
-            raise ValueError(f"--max-steps must be in 1..500 (Meta-World's limit), got {self.max_steps}")
-        if self.workers < 1:
-            raise ValueError(f"--workers must be >= 1, got {self.workers}")
-        if self.videos < 0:
-            raise ValueError(f"--videos must be >= 0, got {self.videos}")
+            raise UserError("give at least one --policy RUN")
+        for run in self.policy:
+            if not Path(run).is_dir():
+                what = "is a file, not a run folder" if Path(run).exists() else "does not exist"
+                raise UserError(f"--policy {run!r} {what}")
+        spec.resolve_tasks(self.tasks or spec.eval_tasks)
+        if not 1 <= self.rollouts <= SEED_STRIDE:
+            raise UserError(f"--rollouts must be in 1..{SEED_STRIDE}, got {self.rollouts}")
+        if self.max_steps is not None and not 1 <= self.max_steps <= spec.max_steps:
+            raise UserError(
+                f"--max-steps must be in 1..{spec.max_steps} ({spec.title}'s limit), got {self.max_steps}"
+            )
+        if not 1 <= self.workers <= 64:
+            raise UserError(f"--workers must be in 1..64, got {self.workers}")
+        if not 0 <= self.videos <= 1000:
+            raise UserError(f"--videos must be in 0..1000, got {self.videos}")
+        if self.out.exists() and not self.out.is_dir():
+            raise UserError(f"--out {str(self.out)!r} exists and is not a folder")
         parse_seeds(self.seeds)
 
 
-def run(cfg: EvalConfig) -> int:
-    """Evaluates every policy of ``cfg`` and prints the per-task and overall success table."""
+def run_eval(cfg: EvalCmd) -> int:
+    """The ``raea eval`` stage: evaluates every policy and prints the per-task and overall success table."""
     from raea.eval.rollout import evaluate_runs
-    from raea.sim.metaworld import resolve_tasks
 
-    tasks = resolve_tasks(cfg.tasks or DEFAULT_TASKS[cfg.suite])
-    seeds = parse_seeds(cfg.seeds)
+    spec = get_suite(cfg.suite)
+    tasks = spec.resolve_tasks(cfg.tasks or spec.eval_tasks)
     result = evaluate_runs(  # every policy in one process pool
         [(run_dir, tasks) for run_dir in cfg.policy],
         out=cfg.out,
         rollouts=cfg.rollouts,
-        seeds=seeds,
-        suite=cfg.suite,
+        seeds=parse_seeds(cfg.seeds),
+        suite=spec.name,
         videos=cfg.videos,
         workers=cfg.workers,
         max_steps=cfg.max_steps,
@@ -137,13 +152,3 @@ def _comparisons(cells: Sequence[CellResult]) -> list[Comparison]:
     demos = list(dict.fromkeys(c.key.demos for c in cells if c.key.method == methods[0])) if cells else []
     found = (compare(by_start, methods[0], m, n) for n in demos for m in methods[1:])
     return [c for c in found if c is not None]
-
-
-def cli(argv: list[str], prog: str) -> int:
-    """Entry point of ``raea eval``."""
-    try:
-        cfg = tyro.cli(EvalConfig, args=argv, prog=prog)
-        return run(cfg)
-    except (ValueError, FileNotFoundError, RuntimeError) as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return 2

@@ -7,15 +7,14 @@ regenerates the same report.
 from __future__ import annotations
 
 import json
-import os
-import platform
 import shutil
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from raea.device import describe_machine
 from raea.eval.stats import (
     ALL_TASKS_LABEL,
     CellId,
@@ -52,7 +51,8 @@ def _bar_chart(
     tasks: Sequence[str],
     demos: int,
     path: Path,
-    title: str | None = None,
+    title: str,
+    label: Callable[[str], str] = str,
 ) -> bool:
     import matplotlib
 
@@ -76,10 +76,10 @@ def _bar_chart(
             lo.append(100 * (r.rate - r.ci_low) if r else 0.0)
             hi.append(100 * (r.ci_high - r.rate) if r else 0.0)
         ax.bar(x + (i - (len(methods) - 1) / 2) * width, vals, width, yerr=[lo, hi], capsize=2, label=m)
-    ax.set_xticks(x, [c.replace("-v3", "") if c != ALL_TASKS_LABEL else "mean" for c in cols], fontsize=8)
+    ax.set_xticks(x, [label(c) if c != ALL_TASKS_LABEL else "mean" for c in cols], fontsize=8)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
-    ax.set_title(f"{title or f'Meta-World, {demos} demonstrations'} (95% Wilson intervals)", fontsize=9)
+    ax.set_title(f"{title} (95% Wilson intervals)", fontsize=9)
     ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5), frameon=False)  # clear of the bars
     fig.tight_layout()
     fig.savefig(path)
@@ -109,7 +109,7 @@ def _videos(cells: Sequence[Any], work: Path, out: Path, per_method: int = 1) ->
 
 _ABLATION_TITLES = {
     "status": "status information (paper Table 3)",
-    "modality": "query and instruction modalities (paper Table 2, the modalities Meta-World gives)",
+    "modality": "query and instruction modalities (paper Table 2, the modalities the simulator gives)",
     "observation": "observation modalities, with and without retrieval (paper Table 2's observation rows)",
 }
 """The report's section title of each ablation table."""
@@ -188,6 +188,7 @@ def write_report(
     cells: Sequence[Any],
     preset: Any,
     *,
+    spec: Any,
     work: Path,
     out: Path,
     main_methods: Sequence[str],
@@ -197,6 +198,7 @@ def write_report(
 ) -> Path:
     """Writes ``out/report.md`` (+ ``summary.json``, bar charts, videos) from evaluation cells.
 
+    ``spec`` is the suite's :class:`~raea.sim.base.SuiteSpec` (titles, figure names, task labels);
     ``notes`` maps a method to what it changes; each ablation table is followed by those of its methods.
     """
     out.mkdir(parents=True, exist_ok=True)
@@ -205,10 +207,10 @@ def write_report(
     rows = summarise(outcomes)
     tasks, demos_list = list(preset.tasks), sorted({c.key.demos for c in cells if c.key.demos is not None})
     md = [
-        "# RAEA on Meta-World: reproduction report",
+        f"# RAEA on {spec.title}: reproduction report",
         "",
-        f"Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} on {platform.machine()}, "
-        f"{os.cpu_count()} CPU cores, no GPU. Preset: `{json.dumps(asdict(preset))}`.",
+        f"Generated {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} on a {describe_machine()}. "
+        f"Preset: `{json.dumps(asdict(preset))}`.",
         "",
         "Cells: success rate in % over pooled rollouts, `± std` over training seeds (when >1 seed), "
         "[95% Wilson interval]. Evaluation seeds are disjoint from demo seeds; the bank holds no evaluated task.",
@@ -217,9 +219,11 @@ def write_report(
     ]
     for n in demos_list:
         md += [f"## {n} demonstrations", "", _table(rows, main_methods, tasks, n), ""]
-        fig = out / f"metaworld_{n}demos.png"
-        if _bar_chart(rows, main_methods, tasks, n, fig):
-            md += [f"![Meta-World, {n} demos]({fig.name})", ""]
+        fig = out / f"{spec.name}_{n}demos.png"
+        if _bar_chart(
+            rows, main_methods, tasks, n, fig, f"{spec.title}, {n} demonstrations", spec.short_name
+        ):
+            md += [f"![{spec.title}, {n} demos]({fig.name})", ""]
     md += [
         "## Does retrieval help here?",
         "",
@@ -251,7 +255,13 @@ def write_report(
                 ]
                 fig = out / f"ablation_{name}_{n}demos.png"
                 if _bar_chart(
-                    same_seeds, methods, tasks, n, fig, f"Ablation: {name}, {n} demos, {seed_note}"
+                    same_seeds,
+                    methods,
+                    tasks,
+                    n,
+                    fig,
+                    f"Ablation: {name}, {n} demos, {seed_note}",
+                    spec.short_name,
                 ):
                     md += [f"![Ablation: {name}]({fig.name})", ""]
                 legend = [

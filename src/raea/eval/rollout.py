@@ -1,8 +1,10 @@
 """Rolling policies out in the real simulator, on both cores, cell by cell (paper §4, "Evaluation").
 
-Success is the environment's own success flag at any step within the step limit (500 in Meta-World);
-a rollout stops at its first success. Evaluation seeds are ``EVAL_SEED_BASE + seed_index * SEED_STRIDE +
-rollout_index``: never below ``EVAL_SEED_BASE``, so they are disjoint from every demonstration seed.
+Success is the environment's own success flag at any step within the step limit (the suite's, e.g. 500
+in Meta-World); a rollout stops at its first success. Evaluation seeds are ``eval_seed_base + seed_index
+* SEED_STRIDE + rollout_index`` (:meth:`raea.sim.base.SuiteSpec.eval_env_seed`): never below the suite's
+``eval_seed_base``, so they are disjoint from every demonstration seed. Environments, instructions and
+seeds come from the suite's :class:`~raea.sim.base.SuiteSpec`; nothing here knows a simulator.
 Rollouts of one or many policy runs (:func:`evaluate_runs`) run in one process pool whose workers load each
 policy lazily and keep the most recent ones; each finished cell is written to disk atomically, and cells
 already on disk with the same parameters are skipped (resume). Cameras are rendered only for the steps
@@ -28,25 +30,12 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from raea.errors import UserError
 from raea.eval.cells import CellKey, CellParams, CellResult, RolloutRecord, load_cell, save_cell
-from raea.eval.policies import (
-    Policy,
-    RunConfig,
-    check_leakage,
-    load_policy,
-    needs_observation,
-    policy_checksum,
-    read_run_config,
-)
+from raea.eval.leakage import check_leakage
 from raea.eval.video import tile_cameras, write_mp4
-
-SEED_STRIDE = 100_000
-"""Environment seeds per evaluation seed index (so seed indices never share a rollout)."""
-VALIDATION_SEED_BASE = 2
-"""Collection base seed of the held-out demonstrations, whose starts :func:`validation_seeds` returns."""
-
-DEFAULT_VIDEO_CAMERAS = ("corner",)
-"""Cameras recorded for a policy that sees none (the scripted expert)."""
+from raea.run import Policy, RunConfig, load_policy, needs_observation, policy_checksum, read_run_config
+from raea.sim.base import SuiteSpec, get_suite
 
 RENDER_MODES = ("lazy", "every")
 """``"lazy"``: render only the observations the policy reads (or records); ``"every"``: after every step."""
@@ -56,18 +45,6 @@ POLICIES_PER_WORKER = 2
 
 ENVS_PER_WORKER = 8
 """Environments a worker keeps, one per (task, cameras, image size); the least recently used is closed."""
-
-
-def eval_env_seed(seed_index: int, rollout_index: int) -> int:
-    """The environment seed of rollout ``rollout_index`` of evaluation seed index ``seed_index``."""
-    from raea.sim.metaworld import EVAL_SEED_BASE
-
-    if seed_index < 0 or not 0 <= rollout_index < SEED_STRIDE:
-        raise ValueError(
-            f"need seed_index >= 0 and 0 <= rollout_index < {SEED_STRIDE}, got seed_index={seed_index}, "
-            f"rollout_index={rollout_index}"
-        )
-    return EVAL_SEED_BASE + seed_index * SEED_STRIDE + rollout_index
 
 
 @dataclass(frozen=True)
@@ -90,7 +67,7 @@ def run_episode(
     video_cameras: Sequence[str] | None = None,
     lazy_render: bool = True,
 ) -> RolloutOutcome:
-    """Rolls ``policy`` out once in ``env`` (a ``MetaWorldEnv``) until first success or ``max_steps``.
+    """Rolls ``policy`` out once in ``env`` (a :class:`raea.sim.base.Env`) until first success or ``max_steps``.
 
     With ``lazy_render`` (and no video), the env renders the reset observation, and after each action
     renders the next observation only if the policy will read it (:func:`~raea.eval.policies.needs_observation`);
@@ -142,6 +119,7 @@ class RolloutJob:
     ``cameras``, ``image_size`` and ``pointcloud_points`` come from the run's config (what the policy sees).
     """
 
+    suite: str
     run_dir: str
     cameras: tuple[str, ...]
     image_size: int
@@ -161,7 +139,7 @@ class _Worker:
     def __init__(self, max_steps: int, lazy_render: bool = True) -> None:
         self.max_steps, self.lazy_render = max_steps, lazy_render
         self.policies: OrderedDict[str, Policy] = OrderedDict()
-        self.envs: OrderedDict[tuple[str, tuple[str, ...], int, int | None], Any] = OrderedDict()
+        self.envs: OrderedDict[tuple[str, str, tuple[str, ...], int, int | None], Any] = OrderedDict()
 
     def policy(self, run_dir: str) -> Policy:
         if run_dir in self.policies:
@@ -172,20 +150,19 @@ class _Worker:
         policy = self.policies[run_dir] = load_policy(run_dir)
         return policy
 
-    def env(self, task: str, cameras: tuple[str, ...], image_size: int, points: int | None = None) -> Any:
-        from raea.sim.metaworld import MetaWorldEnv
-
-        key = (task, cameras, image_size, points)
+    def env(
+        self, spec: SuiteSpec, task: str, cameras: tuple[str, ...], image_size: int, points: int | None = None
+    ) -> Any:
+        key = (spec.name, task, cameras, image_size, points)
         if key in self.envs:
             self.envs.move_to_end(key)
             return self.envs[key]
         while len(self.envs) >= ENVS_PER_WORKER:
             self.envs.popitem(last=False)[1].close()
-        cams = cameras or DEFAULT_VIDEO_CAMERAS
         cloud = points is not None and bool(cameras)
-        env = self.envs[key] = MetaWorldEnv(
+        env = self.envs[key] = spec.make_env(
             task,
-            cameras=cams,
+            cameras=cameras or spec.default_cameras[:1],
             size=image_size,
             render=bool(cameras),
             pointcloud=cloud,
@@ -194,10 +171,15 @@ class _Worker:
         return env
 
     def run(self, job: RolloutJob) -> RolloutRecord:
+        spec = get_suite(job.suite)
         record = job.video_path is not None
-        cams = job.cameras or (DEFAULT_VIDEO_CAMERAS if record else ())
+        cams = job.cameras or (
+            spec.default_cameras[:1] if record else ()
+        )  # a policy that sees none: film one
         policy = self.policy(job.run_dir)
-        env = self.env(job.cell.task, cams, job.image_size, job.pointcloud_points if job.cameras else None)
+        env = self.env(
+            spec, job.cell.task, cams, job.image_size, job.pointcloud_points if job.cameras else None
+        )
         ep = run_episode(
             policy,
             env,
@@ -260,8 +242,9 @@ class EvalRun:
 
 @dataclass(frozen=True)
 class _RunPlan:
-    """One policy run of an evaluation: its config, cell parameters and tasks."""
+    """One policy run of an evaluation: its suite, config, cell parameters and tasks."""
 
+    spec: SuiteSpec
     run_dir: str
     cfg: RunConfig
     params: CellParams
@@ -269,10 +252,8 @@ class _RunPlan:
 
 
 def _jobs_for(run: _RunPlan, key: CellKey, out: Path, videos: int) -> list[RolloutJob]:
-    from raea.sim.metaworld import instructions
-
     params = run.params
-    texts = instructions(key.task)
+    texts = run.spec.instructions(key.task)
     jobs = []
     for si, s in enumerate(params.seeds):
         for r in range(params.rollouts):
@@ -280,6 +261,7 @@ def _jobs_for(run: _RunPlan, key: CellKey, out: Path, videos: int) -> list[Rollo
             rel = f"videos/{key.suite}/{key.task}/{key.stem}__rollout-{s}-{r}.mp4" if n < videos else None
             jobs.append(
                 RolloutJob(
+                    run.spec.name,
                     run.run_dir,
                     run.cfg.cameras,
                     run.cfg.image_size,
@@ -287,7 +269,7 @@ def _jobs_for(run: _RunPlan, key: CellKey, out: Path, videos: int) -> list[Rollo
                     key,
                     s,
                     r,
-                    eval_env_seed(s, r),
+                    run.spec.eval_env_seed(s, r),
                     texts[n % len(texts)],
                     str(out / rel) if rel else None,
                     rel,
@@ -331,16 +313,40 @@ def _execute(
 
 
 def _plan_run(
-    run_dir: str | Path, tasks: Sequence[str], rollouts: int, seeds: Sequence[int], max_steps: int
+    spec: SuiteSpec,
+    run_dir: str | Path,
+    tasks: Sequence[str],
+    rollouts: int,
+    seeds: Sequence[int],
+    max_steps: int,
 ) -> _RunPlan:
     """Reads a run's config, builds its cell parameters and runs the leakage guard for its tasks."""
     cfg = read_run_config(run_dir)
+    check_suite(cfg, spec)
+    for task in tasks:
+        spec.check_task(task)
     params = CellParams(
         rollouts, tuple(seeds), policy_checksum(run_dir), max_steps, cfg.cameras, cfg.image_size
     )
-    env_seeds = [eval_env_seed(s, r) for s in params.seeds for r in range(rollouts)]
+    env_seeds = [spec.eval_env_seed(s, r) for s in params.seeds for r in range(rollouts)]
     check_leakage(cfg, tasks, env_seeds)
-    return _RunPlan(str(run_dir), cfg, params, tuple(tasks))
+    return _RunPlan(spec, str(run_dir), cfg, params, tuple(tasks))
+
+
+def _runs_suite(run_dirs: Sequence[str | Path]) -> str:
+    """The one suite every run was trained for."""
+    suites = {read_run_config(r).suite for r in run_dirs}
+    if len(suites) != 1 or None in suites:
+        raise UserError(
+            f"name the suite to evaluate in: the runs were trained for {sorted(map(str, suites))}"
+        )
+    return str(suites.pop())
+
+
+def check_suite(cfg: RunConfig, spec: SuiteSpec) -> None:
+    """Refuses to roll a policy out in another simulator than the one it was trained for."""
+    if cfg.suite is not None and cfg.suite != spec.name:
+        raise UserError(f"policy {str(cfg.run_dir)!r} was trained for suite {cfg.suite!r}, not {spec.name!r}")
 
 
 def evaluate_runs(
@@ -349,10 +355,10 @@ def evaluate_runs(
     out: str | Path,
     rollouts: int,
     seeds: Sequence[int],
-    suite: str = "metaworld",
+    suite: str | None = None,
     videos: int = 2,
     workers: int = 2,
-    max_steps: int = 500,
+    max_steps: int | None = None,
     progress: bool = True,
     render: str = "lazy",
 ) -> EvalRun:
@@ -367,10 +373,11 @@ def evaluate_runs(
         out: output folder (``cells/`` and ``videos/`` go under it).
         rollouts: rollouts per evaluation seed index.
         seeds: evaluation seed indices.
-        suite: suite label for the cell keys.
+        suite: the simulator (a registered suite's name), also the cell keys' suite; default: the suite
+            the runs were trained for (their configs must name one).
         videos: rollouts per cell saved as mp4.
-        workers: processes (1 = in this process).
-        max_steps: step limit per rollout.
+        workers: processes (1 = in this process; a suite added with ``register_suite`` needs 1).
+        max_steps: step limit per rollout (default: the suite's).
         progress: show a tqdm bar.
         render: ``"lazy"`` renders only the observations a policy reads (same results, faster);
             ``"every"`` renders after every step (for measuring the difference).
@@ -384,21 +391,25 @@ def evaluate_runs(
         ValueError: bad arguments, or two (run, task) pairs that fill the same cell.
     """
     if workers < 1 or videos < 0 or not runs or any(not tasks for _, tasks in runs):
-        raise ValueError(
+        raise UserError(
             f"need workers >= 1, videos >= 0 and some tasks for every run; got workers={workers}, "
             f"videos={videos}, runs={[(str(r), list(t)) for r, t in runs]}"
         )
     if render not in RENDER_MODES:
-        raise ValueError(f"render must be one of {list(RENDER_MODES)}, got {render!r}")
+        raise UserError(f"render must be one of {list(RENDER_MODES)}, got {render!r}")
+    spec = get_suite(suite if suite is not None else _runs_suite([r for r, _ in runs]))
+    max_steps = spec.max_steps if max_steps is None else max_steps
+    if not 1 <= max_steps <= spec.max_steps:
+        raise UserError(f"max_steps must be in 1..{spec.max_steps} ({spec.title}'s limit), got {max_steps}")
     out = Path(out)
-    plans = [_plan_run(run_dir, tasks, rollouts, seeds, max_steps) for run_dir, tasks in runs]
+    plans = [_plan_run(spec, run_dir, tasks, rollouts, seeds, max_steps) for run_dir, tasks in runs]
     owner: dict[CellKey, _RunPlan] = {}
     order: list[CellKey] = []
     for plan in plans:
         for task in plan.tasks:
-            key = CellKey(suite, task, plan.cfg.num_demos, plan.cfg.seed, plan.cfg.method)
+            key = CellKey(spec.name, task, plan.cfg.num_demos, plan.cfg.seed, plan.cfg.method)
             if key in owner:
-                raise ValueError(
+                raise UserError(
                     f"runs {owner[key].run_dir!r} and {plan.run_dir!r} both fill cell {key.task}/{key.stem} "
                     "(same task, method, num_demos and seed); give them distinct 'method' or 'seed' labels"
                     if owner[key].run_dir != plan.run_dir
@@ -434,65 +445,26 @@ def evaluate_runs(
     return EvalRun(tuple(done[k] for k in order), len(jobs), reused)
 
 
-def evaluate_policy(
-    run_dir: str | Path,
-    tasks: Sequence[str],
-    *,
-    out: str | Path,
-    rollouts: int,
-    seeds: Sequence[int],
-    suite: str = "metaworld",
-    videos: int = 2,
-    workers: int = 2,
-    max_steps: int = 500,
-    progress: bool = True,
-    render: str = "lazy",
-) -> EvalRun:
-    """Evaluates one policy run on ``tasks``: one cell per task, resuming from cells already on disk.
-
-    The one-run case of :func:`evaluate_runs`.
-
-    Args:
-        run_dir: the policy's RUN directory.
-        tasks: tasks to evaluate.
-        out: output folder (``cells/`` and ``videos/`` go under it).
-        rollouts: rollouts per evaluation seed index.
-        seeds: evaluation seed indices.
-        suite: suite label for the cell keys.
-        videos: rollouts per cell saved as mp4.
-        workers: processes (1 = in this process).
-        max_steps: step limit per rollout.
-        progress: show a tqdm bar.
-        render: ``"lazy"`` (default) or ``"every"``; see :func:`evaluate_runs`.
-
-    Raises:
-        LeakageError: the policy's bank or demos hold an evaluated task or episode.
-        ValueError: bad arguments.
-    """
-    return evaluate_runs(
-        [(run_dir, tasks)],
-        out=out,
-        rollouts=rollouts,
-        seeds=seeds,
-        suite=suite,
-        videos=videos,
-        workers=workers,
-        max_steps=max_steps,
-        progress=progress,
-        render=render,
-    )
+def evaluate_policy(run_dir: str | Path, tasks: Sequence[str], **kwargs: Any) -> EvalRun:
+    """Evaluates one policy run on ``tasks``: the one-run case of :func:`evaluate_runs` (same keywords)."""
+    return evaluate_runs([(run_dir, tasks)], **kwargs)
 
 
-def validation_seeds(task: str, n: int, base: int = VALIDATION_SEED_BASE) -> list[int]:
+def validation_seeds(suite: str | SuiteSpec, task: str, n: int, base: int | None = None) -> list[int]:
     """``n`` start seeds of ``task`` for validation rollouts: the first-try seeds of collection base ``base``.
 
-    The default base (2) is the one the held-out demonstrations are collected with (``raea collect ...
-    --seed 2``), so the first of these starts are theirs and the rest are unused starts of the same base:
-    below ``EVAL_SEED_BASE`` (never an evaluation seed) and apart from the training demos' base 0.
+    The default base is the suite's ``seed_bases.validation``, the one the held-out demonstrations are
+    collected with (``raea collect SUITE ... --seed 2``), so the first of these starts are theirs and the
+    rest are unused starts of the same base: below the suite's ``eval_seed_base`` (never an evaluation
+    seed) and apart from the training demos' base.
     """
+    from raea.sim.base import suite_of
     from raea.sim.collect import episode_seed
 
-    return [episode_seed(base, task, i, 0) for i in range(n)]
+    spec = suite_of(suite)
+    spec.check_task(task)
+    base = spec.seed_bases.validation if base is None else base
+    return [episode_seed(base, task, i, 0, spec.eval_seed_base) for i in range(n)]
 
 
 def rollout_from_seeds(
@@ -500,7 +472,7 @@ def rollout_from_seeds(
     task: str,
     env_seeds: Sequence[int],
     *,
-    max_steps: int = 500,
+    max_steps: int | None = None,
     workers: int = 1,
     progress: bool = False,
     task_in_bank: bool = False,
@@ -510,24 +482,28 @@ def rollout_from_seeds(
     For choosing settings without touching the evaluation seeds: nothing is written to disk. The leakage
     guard runs as for an evaluation (no start may be one of the run's demonstrations, the bank may not hold
     ``task``). ``task_in_bank=True`` lets the bank hold ``task`` (a positive control: a memory of the task's
-    own demonstrations) as long as none of its episodes started at ``env_seeds``.
+    own demonstrations) as long as none of its episodes started at ``env_seeds``. The simulator is the
+    run's suite; ``max_steps`` defaults to the suite's step limit.
 
     Returns:
         one record per seed, in the order of ``env_seeds``.
     """
-    from raea.sim.metaworld import EVAL_SEED_BASE, instructions
-
-    seeds = [int(s) for s in env_seeds]
-    if not seeds or any(not 0 <= s < EVAL_SEED_BASE for s in seeds):
-        raise ValueError(
-            f"validation env seeds must be a non-empty list in [0, {EVAL_SEED_BASE}), got {seeds[:5]}"
-        )
     cfg = read_run_config(run_dir)
+    if cfg.suite is None:
+        raise UserError(f"policy {str(run_dir)!r} records no suite; it cannot be rolled out")
+    spec = get_suite(cfg.suite)
+    spec.check_task(task)
+    seeds = [int(s) for s in env_seeds]
+    if not seeds or any(not 0 <= s < spec.eval_seed_base for s in seeds):
+        raise UserError(
+            f"validation env seeds must be a non-empty list in [0, {spec.eval_seed_base}), got {seeds[:5]}"
+        )
     check_leakage(cfg, [task], seeds, task_in_bank=task_in_bank)
     key = CellKey("validation", task, cfg.num_demos, cfg.seed, cfg.method)
-    texts = instructions(task)
+    texts = spec.instructions(task)
     jobs = [
         RolloutJob(
+            spec.name,
             str(run_dir),
             cfg.cameras,
             cfg.image_size,
@@ -542,5 +518,6 @@ def rollout_from_seeds(
         )
         for i, s in enumerate(seeds)
     ]
-    done = {job.rollout_index: rec for job, rec in _execute(jobs, max_steps, True, workers, progress)}
+    steps = spec.max_steps if max_steps is None else max_steps
+    done = {job.rollout_index: rec for job, rec in _execute(jobs, steps, True, workers, progress)}
     return [done[i] for i in range(len(jobs))]

@@ -1,6 +1,6 @@
 """Aggregating rollout outcomes into success rates with honest uncertainty (paper §4, "Evaluation").
 
-The paper reports mean success over runs; we add what a reader needs to judge it (DESIGN.md, evaluation
+The paper reports mean success over runs; we add what a reader needs to judge it (the evaluation
 protocol): the mean and spread (sample std, min, max) of the per-training-seed success rates, and a 95%
 Wilson score interval on the rollouts pooled over seeds; comparisons get Newcombe's 95% interval on the
 difference of two rates (the paired form where two policies ran from the same starts) and an exact

@@ -13,11 +13,11 @@ with k = 4, L = 16 took 164 ms vs 636 ms for d_model 128 with two layers per sta
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from raea.errors import UserError, suggest
 from raea.schema import MAX_DIM
 
 CrossAttention = Literal["literal", "standard"]
@@ -29,16 +29,15 @@ OBSERVATION_MODALITIES: tuple[str, ...] = ("image", "pointcloud", "video")
 DEFAULT_VIDEO_FRAMES = 4
 
 
-def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+def check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    """Raises :class:`~raea.errors.UserError` naming ``name`` and ``value`` unless ``value`` is a choice."""
     if value not in choices:
-        close = difflib.get_close_matches(str(value), choices, n=1)
-        hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}.{hint}")
+        raise UserError(f"{name} must be one of {list(choices)}, got {value!r}.{suggest(value, choices)}")
 
 
 def _positive(name: str, value: int) -> None:
     if not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        raise UserError(f"{name} must be an integer >= 1, got {value!r}")
 
 
 def parse_observation(spec: str) -> tuple[str, ...]:
@@ -49,11 +48,11 @@ def parse_observation(spec: str) -> tuple[str, ...]:
     """
     parts = tuple(p.strip() for p in str(spec).split("+"))
     for p in parts:
-        _choice("observation modality", p, OBSERVATION_MODALITIES)
+        check_choice("observation modality", p, OBSERVATION_MODALITIES)
     if len(set(parts)) != len(parts):
-        raise ValueError(f"observation {spec!r} names a modality twice")
+        raise UserError(f"observation {spec!r} names a modality twice")
     if "image" not in parts:
-        raise ValueError(
+        raise UserError(
             f"observation {spec!r} has no 'image': the current camera images are always part of the main "
             "branch (point cloud and video are added to them, as in paper Table 2)"
         )
@@ -136,26 +135,26 @@ class RAEAConfig:
         for name in ("retrieved_layers", "post_layers", "k", "video_frames"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 0:
-                raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+                raise UserError(f"{name} must be an integer >= 0, got {value!r}")
         if self.d_model % self.n_heads:
-            raise ValueError(
+            raise UserError(
                 f"d_model must be divisible by n_heads, got {self.d_model} for d_model and {self.n_heads} for n_heads"
             )
         object.__setattr__(self, "sc_rates", tuple(self.sc_rates))
         if len(self.sc_rates) != self.n_heads:
-            raise ValueError(
+            raise UserError(
                 f"sc_rates needs one down-sampling rate per head: got {len(self.sc_rates)} rates "
                 f"{list(self.sc_rates)} for n_heads={self.n_heads}"
             )
         bad = [r for r in self.sc_rates if not isinstance(r, int) or r < 1]
         if bad:
-            raise ValueError(f"sc_rates must be integers >= 1, got {list(self.sc_rates)} (bad: {bad})")
+            raise UserError(f"sc_rates must be integers >= 1, got {list(self.sc_rates)} (bad: {bad})")
         if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout!r}")
-        _choice("cross_attention", self.cross_attention, CROSS_ATTENTION_CHOICES)
-        _choice("status", self.status, STATUS_CHOICES)
+            raise UserError(f"dropout must be in [0, 1), got {self.dropout!r}")
+        check_choice("cross_attention", self.cross_attention, CROSS_ATTENTION_CHOICES)
+        check_choice("status", self.status, STATUS_CHOICES)
         if not (self.use_instruction or self.use_observation or self.use_proprio):
-            raise ValueError(
+            raise UserError(
                 "the main branch needs at least one input: use_instruction, use_observation and use_proprio "
                 "are all False"
             )
@@ -198,8 +197,8 @@ class RAEAConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
-            hints = {u: difflib.get_close_matches(u, sorted(names), n=1) for u in unknown}
-            raise ValueError(f"unknown RAEAConfig field(s) {unknown} (close matches: {hints})")
+            hints = "".join(suggest(u, names) for u in unknown)
+            raise UserError(f"unknown RAEAConfig field(s) {unknown}.{hints}")
         kw = dict(d)
         if "sc_rates" in kw:
             kw["sc_rates"] = tuple(kw["sc_rates"])

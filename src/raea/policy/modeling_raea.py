@@ -1,6 +1,7 @@
 """The RAEA policy generator G (paper §3.3, Eq. 1-4), readable top to bottom.
 
-Batch contract between the data pipeline and the generator (torch tensors; B batch, k retrieved
+Batch contract between the data pipeline and the generator (the keys are the constants of
+:mod:`raea.policy.batch`, which builds every batch; torch tensors; B batch, k retrieved
 fragments (k may be 0), L fragment length, H action-chunk length, V cameras, N image tokens per camera,
 9 = MAX_DIM)::
 
@@ -58,22 +59,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from raea.policy import batch as K
 from raea.policy.configuration_raea import RAEAConfig
 from raea.schema import MAX_DIM
-
-MAIN_KEYS = ("obs_tokens", "instr_vec", "proprio", "proprio_mask")
-RETRIEVED_KEYS = (
-    "ret_instr_vec",
-    "ret_obs_vec",
-    "ret_actions",
-    "ret_action_mask",
-    "ret_proprio",
-    "ret_proprio_mask",
-    "ret_step_mask",
-    "ret_valid",
-)
-TARGET_KEYS = ("action", "action_mask", "action_step_mask")
-
 
 # ----------------------------------------------------------------------------------------------------
 # building blocks
@@ -332,45 +320,45 @@ class RAEAGenerator(nn.Module):
     def encode_main(self, batch: dict[str, Tensor]) -> Tensor:
         """Main-branch tokens ``(B, Tm, d)`` with position embeddings, readouts last."""
         c = self.config
-        B = batch["proprio"].shape[0]
+        B = batch[K.PROPRIO].shape[0]
         parts = []
         if c.use_instruction:
-            parts.append(self.instr_proj(batch["instr_vec"])[:, None])  # (B, 1, d)
+            parts.append(self.instr_proj(batch[K.INSTR_VEC])[:, None])  # (B, 1, d)
         if c.use_observation:
-            obs = self.obs_proj(batch["obs_tokens"]) + self.camera_emb  # (B, V, N, d)
+            obs = self.obs_proj(batch[K.OBS_TOKENS]) + self.camera_emb  # (B, V, N, d)
             parts.append(obs.flatten(1, 2))  # (B, V*N, d)
         if c.use_pointcloud:
-            parts.append(self.pc_proj(batch["pc_tokens"]) + self.pc_view_emb)  # (B, P, d)
+            parts.append(self.pc_proj(batch[K.PC_TOKENS]) + self.pc_view_emb)  # (B, P, d)
         if c.video_frames:
             video = (
-                self.video_proj(batch["video_vec"]) + self.video_age_emb + self.camera_emb[:, 0]
+                self.video_proj(batch[K.VIDEO_VEC]) + self.video_age_emb + self.camera_emb[:, 0]
             )  # (B, F, V, d)
             parts.append(video.flatten(1, 2))  # (B, F*V, d)
         if c.use_proprio:
-            parts.append(self.proprio_enc(batch["proprio"], batch["proprio_mask"])[:, None])  # (B, 1, d)
+            parts.append(self.proprio_enc(batch[K.PROPRIO], batch[K.PROPRIO_MASK])[:, None])  # (B, 1, d)
         parts.append(self.readouts.expand(B, -1, -1))  # (B, R, d)
         return torch.cat(parts, dim=1) + self.main_pos  # (B, Tm, d)
 
     def encode_retrieved(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Retrieved-policy tokens ``(B, k*Tf, d)`` and their validity mask ``(B, k*Tf)``."""
         c = self.config
-        valid = batch["ret_valid"].bool()  # (B, k)
+        valid = batch[K.RET_VALID].bool()  # (B, k)
         B, k = valid.shape
         L, d = c.fragment_length, c.d_model
-        step = batch["ret_step_mask"].bool() & valid[..., None]  # (B, k, L)
-        zero = torch.zeros((), dtype=batch["ret_instr_vec"].dtype)
-        instr = self.ret_instr_proj(torch.where(valid[..., None], batch["ret_instr_vec"], zero))  # (B, k, d)
-        obs = self.ret_obs_proj(torch.where(valid[..., None], batch["ret_obs_vec"], zero))  # (B, k, d)
+        step = batch[K.RET_STEP_MASK].bool() & valid[..., None]  # (B, k, L)
+        zero = torch.zeros((), dtype=batch[K.RET_INSTR_VEC].dtype)
+        instr = self.ret_instr_proj(torch.where(valid[..., None], batch[K.RET_INSTR_VEC], zero))  # (B, k, d)
+        obs = self.ret_obs_proj(torch.where(valid[..., None], batch[K.RET_OBS_VEC], zero))  # (B, k, d)
         toks, masks = [instr[:, :, None], obs[:, :, None]], [valid[..., None], valid[..., None]]
         if c.status in ("all", "no_proprio"):
-            amask = batch["ret_action_mask"].bool()[:, :, None, :] & step[..., None]  # (B, k, L, 9)
-            toks.append(self.action_enc(batch["ret_actions"], amask))  # (B, k, L, d)
+            amask = batch[K.RET_ACTION_MASK].bool()[:, :, None, :] & step[..., None]  # (B, k, L, 9)
+            toks.append(self.action_enc(batch[K.RET_ACTIONS], amask))  # (B, k, L, d)
             masks.append(step)
         if c.status == "all":
             toks.append(self.state_token.expand(B, k, 1, d))
             masks.append(valid[..., None])
-            pmask = batch["ret_proprio_mask"].bool()[:, :, None, :] & step[..., None]
-            toks.append(self.ret_proprio_enc(batch["ret_proprio"], pmask))  # (B, k, L, d)
+            pmask = batch[K.RET_PROPRIO_MASK].bool()[:, :, None, :] & step[..., None]
+            toks.append(self.ret_proprio_enc(batch[K.RET_PROPRIO], pmask))  # (B, k, L, d)
             masks.append(step)
         toks.append(self.policy_token.expand(B, k, 1, d))
         masks.append(torch.ones(B, k, 1, dtype=torch.bool))  # policy tokens: always valid keys
@@ -400,7 +388,7 @@ class RAEAGenerator(nn.Module):
         """Behaviour-cloning loss (masked MSE) and an info dict."""
         check_batch(batch, self.config, with_target=True)
         pred = self.predict(batch)
-        loss, n = masked_mse(pred, batch["action"], batch["action_mask"], batch["action_step_mask"])
+        loss, n = masked_mse(pred, batch[K.ACTION], batch[K.ACTION_MASK], batch[K.ACTION_STEP_MASK])
         return loss, {"loss": float(loss.detach()), "valid_elements": float(n)}
 
 
@@ -422,36 +410,36 @@ def masked_mse(pred: Tensor, target: Tensor, dim_mask: Tensor, step_mask: Tensor
 def check_batch(batch: dict[str, Tensor], config: RAEAConfig, *, with_target: bool) -> None:
     """Raises ``ValueError`` naming the key and shape when a batch breaks the contract."""
     keys = (
-        list(MAIN_KEYS)
-        + (list(RETRIEVED_KEYS) if config.retrieval else [])
-        + (list(TARGET_KEYS) if with_target else [])
+        list(K.MAIN_KEYS)
+        + (list(K.RETRIEVED_KEYS) if config.retrieval else [])
+        + (list(K.TARGET_KEYS) if with_target else [])
     )
-    keys += ["pc_tokens"] * config.use_pointcloud + ["video_vec"] * (config.video_frames > 0)
-    unused = {"instr_vec": not config.use_instruction, "obs_tokens": not config.use_observation}
+    keys += [K.PC_TOKENS] * config.use_pointcloud + [K.VIDEO_VEC] * (config.video_frames > 0)
+    unused = {K.INSTR_VEC: not config.use_instruction, K.OBS_TOKENS: not config.use_observation}
     keys = [key for key in keys if not unused.get(key, False)]
     missing = [key for key in keys if key not in batch]
     if missing:
         raise ValueError(f"batch is missing key(s) {missing}; it has {sorted(batch)}")
-    B = batch["proprio"].shape[0]
+    B = batch[K.PROPRIO].shape[0]
     V, N, L, k, H = config.n_cameras, config.image_tokens, config.fragment_length, config.k, config.chunk
     expected = {
-        "obs_tokens": (B, V, N, config.obs_dim),
-        "instr_vec": (B, config.instr_dim),
-        "proprio": (B, MAX_DIM),
-        "proprio_mask": (B, MAX_DIM),
-        "pc_tokens": (B, config.pointcloud_views, config.obs_dim),
-        "video_vec": (B, config.video_frames, V, config.obs_dim),
-        "ret_instr_vec": (B, k, config.instr_dim),
-        "ret_obs_vec": (B, k, config.obs_dim),
-        "ret_actions": (B, k, L, MAX_DIM),
-        "ret_action_mask": (B, k, MAX_DIM),
-        "ret_proprio": (B, k, L, MAX_DIM),
-        "ret_proprio_mask": (B, k, MAX_DIM),
-        "ret_step_mask": (B, k, L),
-        "ret_valid": (B, k),
-        "action": (B, H, MAX_DIM),
-        "action_mask": (B, MAX_DIM),
-        "action_step_mask": (B, H),
+        K.OBS_TOKENS: (B, V, N, config.obs_dim),
+        K.INSTR_VEC: (B, config.instr_dim),
+        K.PROPRIO: (B, MAX_DIM),
+        K.PROPRIO_MASK: (B, MAX_DIM),
+        K.PC_TOKENS: (B, config.pointcloud_views, config.obs_dim),
+        K.VIDEO_VEC: (B, config.video_frames, V, config.obs_dim),
+        K.RET_INSTR_VEC: (B, k, config.instr_dim),
+        K.RET_OBS_VEC: (B, k, config.obs_dim),
+        K.RET_ACTIONS: (B, k, L, MAX_DIM),
+        K.RET_ACTION_MASK: (B, k, MAX_DIM),
+        K.RET_PROPRIO: (B, k, L, MAX_DIM),
+        K.RET_PROPRIO_MASK: (B, k, MAX_DIM),
+        K.RET_STEP_MASK: (B, k, L),
+        K.RET_VALID: (B, k),
+        K.ACTION: (B, H, MAX_DIM),
+        K.ACTION_MASK: (B, MAX_DIM),
+        K.ACTION_STEP_MASK: (B, H),
     }
     for key in keys:
         if tuple(batch[key].shape) != expected[key]:

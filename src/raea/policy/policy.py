@@ -1,20 +1,23 @@
 """RAEAPolicy: frozen encoders + policy retriever + policy generator behind a small surface (paper §3).
 
-``forward(batch) -> (loss, info)`` trains the generator on a batch in the contract of
-:mod:`raea.policy.modeling_raea`; ``select_action(observation) -> action`` runs the whole agent on one
+``forward(batch) -> (loss, info)`` trains the generator on a batch of the contract in
+:mod:`raea.policy.batch`; ``select_action(observation) -> action`` runs the whole agent on one
 environment observation: encode the cameras and the instruction, retrieve k fragments from the memory
 bank (query = instruction + observation at the first frame of an instruction, observation only
-afterwards, paper §3.2; or the instruction / the observation only, config.json ``query``), predict a chunk of H actions, de-normalise, and play them from an action queue
-(``n_action_steps`` of each chunk; then a new retrieval and prediction). ``reset()`` starts a new episode.
+afterwards, paper §3.2; or the instruction / the observation only, the run's ``query``), predict a chunk
+of H actions, de-normalise, and play them from an action queue (``n_action_steps`` of each chunk; then a
+new retrieval and prediction). ``reset()`` starts a new episode; :meth:`RAEAPolicy.new_session` gives an
+independent episode state that shares the loaded model (one per client of a server).
 
-A saved policy is a folder: ``model.safetensors``, ``config.json`` (generator config, embodiment, cameras,
-image size, encoder identity, the bank's path and identity, the eval harness's fields) and ``stats.json``
-(per-embodiment normalisation of the policy's own data; under ``@retrieved``, the bank's stats, which
-normalise retrieved fragments).
+A saved policy is a run folder (:mod:`raea.run`): ``model.safetensors``, ``config.json`` (generator
+config, embodiment, cameras, image size, encoder identity, the bank's path and identity) and
+``stats.json`` (per-embodiment normalisation of the policy's own data; under ``@retrieved``, the bank's
+stats, which normalise retrieved fragments).
 """
 
 from __future__ import annotations
 
+import copy
 import json
 from collections.abc import Mapping
 from pathlib import Path
@@ -22,46 +25,62 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import Tensor
 
-from raea.atomic import atomic_path, write_json_atomic
+from raea.atomic import atomic_path
+from raea.errors import UserError
+from raea.policy.batch import Sample, check_query_mode, collate, gather_retrieved, query_inputs, video_indices
 from raea.policy.configuration_raea import RAEAConfig
 from raea.policy.modeling_raea import RAEAGenerator
 from raea.policy.normalize import Normalizer
+from raea.run import (
+    MODEL_NAME,
+    STATS_NAME,
+    RunConfig,
+    RunError,
+    load_state_dict_checked,
+    read_run_config,
+    write_run_config,
+)
 from raea.schema import EmbodimentSpec
-
-MODEL_FILE = "model.safetensors"
-CONFIG_FILE = "config.json"
-STATS_FILE = "stats.json"
 
 
 def save_generator(
-    folder: str | Path, generator: RAEAGenerator, normalizer: Normalizer, meta: Mapping
+    folder: str | Path, generator: RAEAGenerator, normalizer: Normalizer, run: RunConfig
 ) -> None:
-    """Writes model.safetensors, stats.json and config.json (``meta`` + the generator config) atomically."""
+    """Writes model.safetensors, stats.json, then config.json (``run`` + the generator config) atomically."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    with atomic_path(folder / MODEL_FILE) as tmp:
-        save_file({k: v.contiguous() for k, v in generator.state_dict().items()}, str(tmp))
-    normalizer.save(folder / STATS_FILE)
-    write_json_atomic(
-        folder / CONFIG_FILE, {**meta, "policy_type": "raea", "generator": generator.config.to_dict()}
-    )
+    with atomic_path(folder / MODEL_NAME) as tmp:
+        save_file({k: v.detach().cpu().contiguous() for k, v in generator.state_dict().items()}, str(tmp))
+    normalizer.save(folder / STATS_NAME)
+    write_run_config(folder, run.with_updates(policy_type="raea", generator=generator.config.to_dict()))
 
 
-def load_generator(folder: str | Path) -> tuple[RAEAGenerator, Normalizer, dict]:
-    """Inverse of :func:`save_generator`: (generator in eval mode, normalizer, config dict)."""
-    folder = Path(folder)
-    for name in (MODEL_FILE, CONFIG_FILE, STATS_FILE):
-        if not (folder / name).is_file():
-            raise FileNotFoundError(f"RAEA policy folder {str(folder)!r} has no {name}")
-    meta = json.loads((folder / CONFIG_FILE).read_text())
-    if meta.get("policy_type") != "raea":
-        raise ValueError(f"{folder / CONFIG_FILE}: policy_type is {meta.get('policy_type')!r}, not 'raea'")
-    generator = RAEAGenerator(RAEAConfig.from_dict(meta["generator"]))
-    generator.load_state_dict(load_file(str(folder / MODEL_FILE)))
-    return generator.eval(), Normalizer.load(folder / STATS_FILE), meta
+def load_generator(run: RunConfig) -> tuple[RAEAGenerator, Normalizer]:
+    """Inverse of :func:`save_generator`: (generator in eval mode, normalizer) of a RAEA run.
+
+    Raises:
+        RunError: the run is not a RAEA run, or its weights or stats are missing, corrupt or do not fit.
+    """
+    folder = run.run_dir or Path(".")
+    if run.policy_type != "raea":
+        raise RunError(f"{run.path}: policy_type is {run.policy_type!r}, not 'raea'")
+    try:
+        config = RAEAConfig.from_dict(run.require("generator"))
+    except (TypeError, ValueError, UserError) as e:
+        raise RunError(f"{run.path}: the 'generator' config is invalid ({e})") from e
+    generator = RAEAGenerator(config)
+    load_state_dict_checked(generator, folder / MODEL_NAME)
+    stats = folder / STATS_NAME
+    if not stats.is_file():
+        raise RunError(f"RAEA run {str(folder)!r} has no {STATS_NAME}")
+    try:
+        normalizer = Normalizer.load(stats)
+    except (ValueError, KeyError, TypeError) as e:
+        raise RunError(f"{stats}: unreadable normalisation stats ({e})") from e
+    return generator.eval(), normalizer
 
 
 class RAEAPolicy:
@@ -74,9 +93,10 @@ class RAEAPolicy:
         cameras: camera names, in the order the generator was trained on.
         encoder: a ``MultiModalEncoder`` holding ``"text"`` and ``"image"`` encoders.
         retriever: a ``raea.bank.Retriever`` (``None`` iff ``generator.config.k == 0``).
-        meta: the rest of config.json (kept for :meth:`save_pretrained`).
+        run: the run's config (its ``query``, ``instruction`` and ``image_hw`` are read).
         n_action_steps: actions of each predicted chunk that are executed (default: the whole chunk).
         include, exclude: ``raea.bank.Filter`` restrictions on retrieval (e.g. the leakage guard).
+        device: where the generator runs (``"cpu"``, ``"cuda"``).
     """
 
     def __init__(
@@ -87,29 +107,37 @@ class RAEAPolicy:
         cameras: list[str],
         encoder: Any,
         retriever: Any | None = None,
-        meta: Mapping | None = None,
+        run: RunConfig | None = None,
         n_action_steps: int | None = None,
         include: Any | None = None,
         exclude: Any | None = None,
+        device: str = "cpu",
     ) -> None:
         c = generator.config
         if c.retrieval and retriever is None:
-            raise ValueError(f"the generator retrieves k={c.k} fragments but no retriever (bank) was given")
+            raise UserError(f"the generator retrieves k={c.k} fragments but no retriever (bank) was given")
         if len(cameras) != c.n_cameras:
-            raise ValueError(f"the generator expects {c.n_cameras} cameras, got {len(cameras)}: {cameras}")
+            raise UserError(f"the generator expects {c.n_cameras} cameras, got {len(cameras)}: {cameras}")
         n = c.chunk if n_action_steps is None else n_action_steps
         if not 1 <= n <= c.chunk:
-            raise ValueError(f"n_action_steps must be in 1..chunk={c.chunk}, got {n_action_steps}")
+            raise UserError(f"n_action_steps must be in 1..chunk={c.chunk}, got {n_action_steps}")
         if c.video_frames and n != c.video_stride:
-            raise ValueError(
+            raise UserError(
                 f"the generator sees video frames every video_stride={c.video_stride} steps, so it must "
                 f"predict that often: n_action_steps must be {c.video_stride}, got {n}"
             )
         normalizer.get("action", embodiment.name)  # missing stats: error now, not mid-episode
-        self.generator, self.normalizer, self.embodiment = generator, normalizer, embodiment
+        self.run = run if run is not None else RunConfig("raea")
+        self.query_mode = check_query_mode(str(self.run.get("query", "both")))
+        from raea.encoders.spoken import check_instruction_mode
+
+        self.instruction_mode = check_instruction_mode(str(self.run.get("instruction", "text")))
+        self.device = torch.device(device)
+        self.generator, self.normalizer, self.embodiment = generator.to(self.device), normalizer, embodiment
         self.cameras, self.encoder, self.retriever = list(cameras), encoder, retriever
-        self.meta = dict(meta or {})
         self.n_action_steps, self.include, self.exclude = n, include, exclude
+        hw = self.run.get("image_hw")
+        self.image_hw: tuple[int, int] | None = None if hw is None else (int(hw[0]), int(hw[1]))
         self._instr_cache: dict[str, np.ndarray] = {}
         self._instr_encoder: Any = None
         self._pc_encoder: Any = None
@@ -128,20 +156,27 @@ class RAEAPolicy:
         self._step = 0  # steps since reset
         self._pooled: dict[int, np.ndarray] = {}  # step -> pooled (V, 1280) of the frames seen ("video")
 
+    def new_session(self) -> RAEAPolicy:
+        """An independent episode state (queue, query state, video history) sharing this policy's loaded
+        generator, encoders, retriever and instruction cache; starts reset."""
+        other = copy.copy(self)
+        other.reset()
+        return other
+
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         """Behaviour-cloning loss of the generator on a contract batch."""
         return self.generator(batch)
 
     @torch.no_grad()
     def select_action(self, observation: Mapping[str, Any]) -> np.ndarray:
-        """One raw action ``(action_dim,)`` float32 for a Meta-World-style observation dict.
+        """One raw action ``(action_dim,)`` float32 for an observation dict.
 
         ``observation``: ``{"images": {camera: (H, W, 3) uint8}, "proprio": (proprio_dim,),
         "instruction": str, ...}``.
         """
         instruction = str(observation.get("instruction") or "")
         if not instruction:
-            raise ValueError("observation needs a non-empty 'instruction' string")
+            raise UserError("observation needs a non-empty 'instruction' string")
         if instruction != self._last_instruction:
             self._queue = []  # a new instruction: re-query with instruction + observation
         if not self._queue:
@@ -163,11 +198,6 @@ class RAEAPolicy:
         """
         return not self._queue
 
-    @property
-    def instruction_mode(self) -> str:
-        """The instruction modality the run was trained with (config.json ``instruction``; default ``"text"``)."""
-        return str(self.meta.get("instruction", "text"))
-
     def _instruction_vector(self, instruction: str) -> np.ndarray:
         vec = self._instr_cache.get(instruction)
         if vec is None:
@@ -182,11 +212,10 @@ class RAEAPolicy:
     def _observation_features(self, images: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         missing = [c for c in self.cameras if c not in images]
         if missing:
-            raise ValueError(f"observation lacks camera(s) {missing}; it has {sorted(images)}")
+            raise UserError(f"observation lacks camera(s) {missing}; it has {sorted(images)}")
         frames = [np.asarray(images[c], np.uint8) for c in self.cameras]
-        size = self.meta.get("image_hw")
-        if size is not None:
-            frames = [_resize(f, (int(size[0]), int(size[1]))) for f in frames]
+        if self.image_hw is not None:
+            frames = [resize_image(f, self.image_hw) for f in frames]
         image = self.encoder.encoders["image"]
         if len({f.shape for f in frames}) == 1:
             pooled, tokens = image.encode_tokens(np.stack(frames))  # (V, 1280), (V, N, 1280)
@@ -200,47 +229,65 @@ class RAEAPolicy:
     def predict_chunk(
         self, observation: Mapping[str, Any], instruction: str, first_frame: bool
     ) -> np.ndarray:
-        """Raw action chunk ``(H, action_dim)`` for one observation."""
+        """Raw action chunk ``(H, action_dim)`` for one observation.
+
+        ``first_frame``: query the memory with instruction + observation (an episode's or an
+        instruction's first frame) rather than the observation alone (with the run's ``query`` "both").
+        """
+        c = self.config
         pooled, tokens = self._observation_features(observation["images"])
         instr = self._instruction_vector(instruction)
         proprio, pmask = self.embodiment.pad_proprio(np.asarray(observation["proprio"], np.float32))
         emb = self.embodiment.name
+        sample = Sample(
+            embodiment=emb,
+            tokens=tokens,
+            instr=instr,
+            proprio=proprio,
+            proprio_mask=pmask,
+            pointcloud=self._pointcloud_tokens(observation) if c.use_pointcloud else None,
+            video=self._video(pooled) if c.video_frames else None,
+        )
+        retrieved = self._retrieve(instr, pooled.mean(axis=0), first_frame) if c.retrieval else None
+        batch = {k: v.to(self.device) for k, v in collate([sample], c, self.normalizer, retrieved).items()}
+        pred = self.generator.predict(batch)[0].cpu().numpy()  # (H, 9) normalised
         _, amask = self.embodiment.pad_action(np.zeros(self.embodiment.action_dim, np.float32))
-        batch = {
-            "obs_tokens": tokens[None],
-            "instr_vec": instr[None],
-            "proprio": self.normalizer.normalize("proprio", proprio, emb)[None],
-            "proprio_mask": pmask[None],
-        }
-        if self.config.use_pointcloud:
-            batch["pc_tokens"] = self._pointcloud_tokens(observation)[None]
-        if self.config.video_frames:
-            batch["video_vec"] = self._video(pooled)[None]
-        if self.config.retrieval:
-            batch.update(self._retrieve(instr, pooled.mean(axis=0), first_frame))
-        tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
-        pred = self.generator.predict(tensors)[0].numpy()  # (H, 9) normalised
         raw = self.normalizer.denormalize("action", np.where(amask, pred, 0.0), emb)
         return self.embodiment.unpad_action(raw).astype(np.float32)
 
     def _pointcloud_tokens(self, observation: Mapping[str, Any]) -> np.ndarray:
         cloud = observation.get("pointcloud")
         if cloud is None:
-            raise ValueError(
+            raise UserError(
                 "the policy was trained with point clouds (observation image+pointcloud) but the observation "
                 f"has no 'pointcloud'; it has {sorted(observation)} (build the env with pointcloud=True)"
             )
         if self._pc_encoder is None:
-            from raea.encoders.pointcloud import PointCloudEncoder
+            from raea.encoders.pointcloud import PointCloudConfig, PointCloudEncoder
 
-            self._pc_encoder = PointCloudEncoder(self.encoder.encoders["image"])
+            cfg = PointCloudConfig(bounds=self.pointcloud_bounds)
+            self._pc_encoder = PointCloudEncoder(self.encoder.encoders["image"], cfg)
         return np.asarray(self._pc_encoder.encode_views([np.asarray(cloud, np.float32)])[0], np.float32)
+
+    @property
+    def pointcloud_bounds(self) -> Any:
+        """The workspace box the run's point-cloud encoder renders (``None`` if it sees no point cloud)."""
+        if not self.config.use_pointcloud:
+            return None
+        bounds = self.run.get("pointcloud_bounds")
+        if bounds is None:  # the suite's workspace, which training used
+            from raea.sim.base import get_suite
+
+            if self.run.suite is None:
+                raise RunError(
+                    f"{self.run.path}: a point-cloud run must record pointcloud_bounds or its suite"
+                )
+            bounds = get_suite(self.run.suite).pointcloud_bounds
+        return _bounds(bounds)
 
     def _video(self, pooled: np.ndarray) -> np.ndarray:
         """``(F, V, 1280)``: the pooled vectors of the frames ``j * video_stride`` steps back, as in training
-        (:func:`raea.train.data.video_indices`); a step never seen takes the latest frame seen before it."""
-        from raea.train.data import video_indices
-
+        (:func:`raea.policy.batch.video_indices`); a step never seen takes the latest frame seen before it."""
         c = self.config
         self._pooled[self._step] = pooled
         seen = np.asarray(sorted(self._pooled))
@@ -250,18 +297,7 @@ class RAEAPolicy:
         ]
         return np.stack([self._pooled[int(i)] for i in past])
 
-    @property
-    def query_mode(self) -> str:
-        """The retrieval query the run was trained with (config.json ``query``; older runs: ``"both"``).
-
-        ``"both"``: instruction + observation at an instruction's first frame, observation afterwards;
-        ``"text"``: the instruction at every prediction; ``"image"``: the observation at every prediction.
-        """
-        return str(self.meta.get("query", "both"))
-
     def _retrieve(self, instr: np.ndarray, obs: np.ndarray, first_frame: bool) -> dict[str, np.ndarray]:
-        from raea.train.data import gather_retrieved, query_inputs
-
         assert self.retriever is not None
         inputs = query_inputs(self.query_mode, instr[None], obs[None], np.asarray([first_frame]))
         query = self.retriever.query_vectors(**inputs)
@@ -274,64 +310,65 @@ class RAEAPolicy:
 
     def save_pretrained(self, folder: str | Path) -> None:
         """Writes model.safetensors, config.json (with the bank's path and identity) and stats.json."""
-        meta = dict(self.meta)
-        meta.update(
+        run = self.run.with_updates(
+            cameras=tuple(self.cameras),
             embodiment=self.embodiment.to_dict(),
-            cameras=self.cameras,
             encoder_identity=json.loads(json.dumps(self.encoder.identity())),
             n_action_steps=self.n_action_steps,
             retrieval=self.config.retrieval,
         )
         if self.retriever is not None:
-            meta.update(
-                bank_path=str(Path(self.retriever.bank.root).resolve()),
+            run = run.with_updates(
+                bank_path=Path(self.retriever.bank.root).resolve(),
                 bank_identity=bank_identity(self.retriever.bank),
             )
-        save_generator(folder, self.generator, self.normalizer, meta)
+        save_generator(folder, self.generator, self.normalizer, run)
 
     @classmethod
-    def from_pretrained(
+    def from_pretrained(cls, folder: str | Path, **kwargs: Any) -> RAEAPolicy:
+        """Loads a saved policy from its run folder (see :meth:`from_run` for the options)."""
+        return cls.from_run(read_run_config(folder), **kwargs)
+
+    @classmethod
+    def from_run(
         cls,
-        folder: str | Path,
+        run: RunConfig,
         bank: str | Path | Any | None = None,
         encoder: Any | None = None,
+        device: str = "cpu",
         **kwargs: Any,
     ) -> RAEAPolicy:
-        """Loads a saved policy; ``bank`` (path or ``MemoryBank``) overrides config.json's ``bank_path``.
+        """Loads the policy of a run; ``bank`` (path or ``MemoryBank``) overrides the run's ``bank_path``.
 
-        ``encoder`` defaults to ``raea.encoders.load_encoders`` with the saved dim and seed; its identity
-        must equal the saved one. Extra keyword arguments go to the constructor (e.g. ``exclude``).
+        ``encoder`` defaults to the frozen encoders of the saved identity; its identity must equal the
+        saved one. Extra keyword arguments go to the constructor (e.g. ``exclude``, ``n_action_steps``).
+
+        Raises:
+            RunError: the run's files are missing, corrupt or inconsistent, or its bank cannot be opened.
         """
-        generator, normalizer, meta = load_generator(folder)
-        saved = meta.get("encoder_identity") or {}
+        generator, normalizer = load_generator(run)
+        saved = run.get("encoder_identity") or {}
         if encoder is None:
-            from raea.encoders import load_encoders
+            from raea.encoders import encoders_for
 
-            encoder = load_encoders(
-                ("text", "image"), dim=int(saved.get("dim", 512)), seed=int(saved.get("seed", 0))
-            )
+            encoder = encoders_for(saved or None)
         mine = json.loads(json.dumps(encoder.identity()))
         if saved and mine != saved:
-            raise ValueError(f"{folder}: the policy was trained with encoders {saved}, but got {mine}")
-        from raea.encoders.spoken import INSTRUCTION_MODES
-        from raea.policy.configuration_raea import _choice
-        from raea.train.data import QUERY_MODES
-
-        config_path = Path(folder) / CONFIG_FILE
-        _choice(f"{config_path}: instruction", str(meta.get("instruction", "text")), INSTRUCTION_MODES)
-        retriever = None
-        if generator.config.retrieval:
-            _choice(f"{config_path}: query", str(meta.get("query", "both")), QUERY_MODES)
-            retriever = _open_retriever(folder, meta, bank, encoder)
+            raise RunError(f"{run.path}: the policy was trained with encoders {saved}, but got {mine}")
+        retriever = _open_retriever(run, bank, encoder) if generator.config.retrieval else None
+        embodiment = run.embodiment
+        if embodiment is None:
+            raise RunError(f"{run.path}: lacks the field 'embodiment' that a 'raea' run needs")
         return cls(
             generator,
             normalizer,
-            EmbodimentSpec.from_dict(meta["embodiment"]),
-            list(meta["cameras"]),
+            embodiment,
+            list(run.cameras),
             encoder,
             retriever,
-            meta=meta,
-            n_action_steps=kwargs.pop("n_action_steps", meta.get("n_action_steps")),
+            run=run,
+            n_action_steps=kwargs.pop("n_action_steps", run.get("n_action_steps")),
+            device=device,
             **kwargs,
         )
 
@@ -349,29 +386,35 @@ def bank_identity(bank: Any) -> dict:
     }
 
 
-def _open_retriever(folder: str | Path, meta: Mapping, bank: Any, encoder: Any) -> Any:
+def _open_retriever(run: RunConfig, bank: Any, encoder: Any) -> Any:
     from raea.bank import MemoryBank, Retriever, RetrieverConfig
 
+    generator = run.require("generator")
     if bank is None:
-        bank = meta.get("bank_path")
-        if not bank:
-            raise ValueError(
-                f"{folder}: the policy retrieves (k={meta['generator']['k']}) but has no bank_path"
-            )
+        bank = run.bank_path
+        if bank is None:
+            raise RunError(f"{run.path}: the policy retrieves (k={generator['k']}) but has no bank_path")
     if isinstance(bank, str | Path):
         if not Path(bank).exists():
-            raise FileNotFoundError(f"{folder}: memory bank {str(bank)!r} does not exist; pass bank=...")
+            raise RunError(f"{run.path}: memory bank {str(bank)!r} does not exist; pass bank=...")
         bank = MemoryBank.open(bank)
-    if bank.fragment_length != meta["generator"]["fragment_length"]:
-        raise ValueError(
-            f"bank fragment_length {bank.fragment_length} != the generator's {meta['generator']['fragment_length']}"
+    if bank.fragment_length != generator["fragment_length"]:
+        raise RunError(
+            f"{run.path}: bank fragment_length {bank.fragment_length} != the generator's {generator['fragment_length']}"
         )
-    rcfg = dict(meta.get("retriever") or {})
-    rcfg["k"] = int(meta["generator"]["k"])
+    rcfg = dict(run.get("retriever") or {})
+    rcfg["k"] = int(generator["k"])
     return Retriever(bank, encoder, RetrieverConfig(**rcfg))
 
 
-def _resize(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+def _bounds(value: Any) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    lo, hi = value
+    return (float(lo[0]), float(lo[1]), float(lo[2])), (float(hi[0]), float(hi[1]), float(hi[2]))
+
+
+def resize_image(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """Resizes a uint8 ``(H, W, 3)`` image to ``hw`` with PIL bilinear, as training's images were
+    rendered at that size (a no-op at the same size)."""
     if image.shape[:2] == hw:
         return image
     from PIL import Image

@@ -1,13 +1,13 @@
-"""``raea collect``: scripted-expert demonstrations into a LeRobot v3.0 dataset.
+"""``raea collect SUITE``: scripted-expert demonstrations into a LeRobot v3.0 dataset (paper §4's demos).
 
-Paper §4 (Meta-World): the policy is trained on a few expert demonstrations per task, from seeds
-disjoint from the evaluation seeds, and the memory bank holds demonstrations of other tasks. This
-module runs Meta-World's scripted experts in a pool of worker processes (one simulator each), keeps
-only episodes that reach the environment's own success flag, and appends them to the episode store in
-a fixed order, so a run is deterministic for its seed and an interrupted run resumes where it stopped.
+Runs a suite's scripted experts in a pool of worker processes (one simulator each), keeps only episodes
+that reach the environment's own success flag, and appends them to the episode store in a fixed order,
+so a run is deterministic for its seed and an interrupted run resumes where it stopped. Everything
+suite-specific (environments, experts, instructions, cameras, seed bases) comes from the suite's
+:class:`~raea.sim.base.SuiteSpec`.
 
 Seeds: episode ``j`` of task ``t`` tries the candidate seeds ``episode_seed(S, t, j, k)`` for
-``k = 0, 1, ...`` and keeps the first that succeeds; all are below :data:`EVAL_SEED_BASE`.
+``k = 0, 1, ...`` and keeps the first that succeeds; all are below the suite's ``eval_seed_base``.
 """
 
 from __future__ import annotations
@@ -15,38 +15,35 @@ from __future__ import annotations
 import hashlib
 import multiprocessing as mp
 import os
-import sys
 import time
 from collections.abc import Callable, Generator, Sequence
 from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import tyro
 from tqdm import tqdm
 
 from raea.schema import Episode
+from raea.sim.base import SimError, SuiteSpec, get_suite
 
 MAX_TRIES = 100
 """Candidate seeds per episode before collection gives up on it."""
 
-SOURCE = "metaworld"
-ROBOT_TYPE = "sawyer"
-
 
 @dataclass(frozen=True)
-class MetaWorldCollect:
-    """Collect successful scripted-expert episodes of Meta-World v3 tasks into a LeRobot v3.0 dataset.
+class CollectCmd:
+    """Collect successful scripted-expert episodes of a suite's tasks into a LeRobot v3.0 dataset.
 
     Attributes:
-        tasks: comma-separated task names (``drawer-open-v3,hammer-v3``), suite names (``r3m5``) or ``all``.
+        suite: the simulator (``metaworld``).
+        tasks: comma-separated task names and task-set names (e.g. ``r3m5``, ``all``).
         out: dataset folder; an existing dataset with the same settings is resumed.
         episodes: successful episodes to collect per task.
-        cameras: comma-separated camera names (corner, corner2, corner3, corner4, topview, gripperPOV,
-            behindGripper).
-        size: square image size in pixels.
+        cameras: comma-separated camera names (default: the suite's two default cameras).
+        size: square image size in pixels (default: the suite's).
         depth: also store per-camera depth maps (metres).
         pointcloud: also store a workspace-cropped point cloud per step.
         pointcloud_points: points per cloud.
@@ -54,13 +51,15 @@ class MetaWorldCollect:
         seed: base seed S; episode seeds derive from (S, task, episode index).
         workers: simulator worker processes (1 = run in this process).
         stop_after: steps to keep recording after the first success.
+        progress: show a progress bar.
     """
 
+    suite: Annotated[str, tyro.conf.Positional]
     tasks: str
     out: Path
     episodes: int = 10
-    cameras: str = "corner,topview"
-    size: int = 128
+    cameras: str | None = None
+    size: int | None = None
     depth: bool = False
     pointcloud: bool = False
     pointcloud_points: int = 1024
@@ -68,36 +67,42 @@ class MetaWorldCollect:
     seed: int = 0
     workers: int = 2
     stop_after: int = 10
+    progress: bool = True
 
     def __post_init__(self) -> None:
-        from raea.sim.metaworld import resolve_cameras, resolve_tasks
-
-        resolve_tasks(self.tasks)
-        resolve_cameras(self.cameras)
-        if self.episodes < 1:
-            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
-        if not 8 <= self.size <= 2048:
-            raise ValueError(f"--size must be 8..2048 pixels, got {self.size}")
+        spec = get_suite(self.suite)
+        spec.resolve_tasks(self.tasks)
+        spec.resolve_cameras(self.cameras)
+        if not 1 <= self.episodes <= 100_000:
+            raise SimError(f"--episodes must be in 1..100000, got {self.episodes}")
+        if self.size is not None and not 8 <= self.size <= 2048:
+            raise SimError(f"--size must be 8..2048 pixels, got {self.size}")
         if not 0 <= self.seed < 2**31:
-            raise ValueError(f"--seed must be in 0..2**31-1, got {self.seed}")
-        if self.workers < 1:
-            raise ValueError(f"--workers must be >= 1, got {self.workers}")
-        if not 0 <= self.stop_after < 500:
-            raise ValueError(f"--stop-after must be 0..499 steps, got {self.stop_after}")
-        if self.pointcloud_points < 1:
-            raise ValueError(f"--pointcloud-points must be >= 1, got {self.pointcloud_points}")
+            raise SimError(f"--seed must be in 0..2**31-1, got {self.seed}")
+        if not 1 <= self.workers <= 64:
+            raise SimError(f"--workers must be in 1..64, got {self.workers}")
+        if not 0 <= self.stop_after < spec.max_steps:
+            raise SimError(f"--stop-after must be 0..{spec.max_steps - 1} steps, got {self.stop_after}")
+        if not 1 <= self.pointcloud_points <= 1_000_000:
+            raise SimError(f"--pointcloud-points must be in 1..1000000, got {self.pointcloud_points}")
+        if self.out.exists() and not self.out.is_dir():
+            raise SimError(f"--out {str(self.out)!r} exists and is not a folder")
+
+    @property
+    def spec(self) -> SuiteSpec:
+        return get_suite(self.suite)
 
     @property
     def task_list(self) -> list[str]:
-        from raea.sim.metaworld import resolve_tasks
-
-        return resolve_tasks(self.tasks)
+        return self.spec.resolve_tasks(self.tasks)
 
     @property
     def camera_list(self) -> list[str]:
-        from raea.sim.metaworld import resolve_cameras
+        return self.spec.resolve_cameras(self.cameras)
 
-        return resolve_cameras(self.cameras)
+    @property
+    def image_size(self) -> int:
+        return self.size if self.size is not None else self.spec.image_size
 
 
 @dataclass
@@ -124,19 +129,17 @@ class TaskSummary:
     gave_up: list[int] = field(default_factory=list)
 
 
-def episode_seed(seed: int, task: str, index: int, attempt: int) -> int:
+def episode_seed(seed: int, task: str, index: int, attempt: int, limit: int) -> int:
     """The ``attempt``-th candidate seed for episode ``index`` of ``task`` under base seed ``seed``.
 
     Candidates of one task never collide (``index * MAX_TRIES + attempt`` after a per-(seed, task)
-    offset) and are always below :data:`~raea.sim.metaworld.EVAL_SEED_BASE`.
+    offset) and are always below ``limit`` (the suite's ``eval_seed_base``).
     """
-    from raea.sim.metaworld import EVAL_SEED_BASE
-
     if not 0 <= attempt < MAX_TRIES:
         raise ValueError(f"attempt must be 0..{MAX_TRIES - 1}, got {attempt}")
     digest = hashlib.blake2b(f"{seed}/{task}".encode(), digest_size=8).digest()
-    offset = int.from_bytes(digest, "little") % EVAL_SEED_BASE
-    return (offset + index * MAX_TRIES + attempt) % EVAL_SEED_BASE
+    offset = int.from_bytes(digest, "little") % limit
+    return (offset + index * MAX_TRIES + attempt) % limit
 
 
 def episode_id(task: str, index: int) -> str:
@@ -168,7 +171,7 @@ def rollout(env: Any, seed: int, stop_after: int) -> tuple[list[dict], np.ndarra
 
 
 def build_episode(
-    cfg: MetaWorldCollect,
+    cfg: CollectCmd,
     task: str,
     index: int,
     seed: int,
@@ -178,19 +181,21 @@ def build_episode(
     audio: list[tuple[int, np.ndarray]] | None,
 ) -> Episode:
     """Packs one recorded rollout as an :class:`~raea.schema.Episode`."""
-    from raea.sim.metaworld import EMBODIMENT, FPS, instructions
-
+    spec = cfg.spec
     images = {c: np.stack([o["images"][c] for o in observations]) for c in cfg.camera_list}
     depth = (
         {c: np.stack([o["depth"][c] for o in observations]) for c in cfg.camera_list} if cfg.depth else None
     )
     cloud = np.stack([o["pointcloud"] for o in observations]) if cfg.pointcloud else None
+    extra = {}
+    if spec.environment_state_dim is not None:
+        extra["environment_state"] = np.stack([o["state"] for o in observations]).astype(np.float32)
     return Episode(
-        source=SOURCE,
-        embodiment=EMBODIMENT,
+        source=spec.source,
+        embodiment=spec.embodiment,
         episode_id=episode_id(task, index),
         task=task,
-        instructions=list(instructions(task)),
+        instructions=list(spec.instructions(task)),
         images=images,
         proprio=np.stack([o["proprio"] for o in observations]).astype(np.float32),
         actions=actions,
@@ -199,31 +204,35 @@ def build_episode(
         audio=audio,
         success=success,
         seed=seed,
-        fps=FPS,
-        extra={"environment_state": np.stack([o["state"] for o in observations]).astype(np.float32)},
+        fps=spec.fps,
+        extra=extra,
     )
 
 
 class _Worker:
     """One simulator process's state: an env for the current task and its spoken instructions."""
 
-    def __init__(self, cfg: MetaWorldCollect) -> None:
+    def __init__(self, cfg: CollectCmd) -> None:
         self.cfg = cfg
         self.task: str | None = None
         self.env: Any = None
         self.audio: list[tuple[int, np.ndarray]] | None = None
 
     def _switch(self, task: str) -> None:
-        from raea.sim.metaworld import MetaWorldEnv, instructions
         from raea.sim.speech import speak_all
 
         if self.env is not None:
             self.env.close()
         cfg = self.cfg
-        self.env = MetaWorldEnv(
-            task, cfg.camera_list, cfg.size, cfg.depth, cfg.pointcloud, cfg.pointcloud_points
+        self.env = cfg.spec.make_env(
+            task,
+            cameras=cfg.camera_list,
+            size=cfg.image_size,
+            depth=cfg.depth,
+            pointcloud=cfg.pointcloud,
+            pointcloud_points=cfg.pointcloud_points,
         )
-        self.audio = speak_all(instructions(task)) if cfg.audio else None
+        self.audio = speak_all(cfg.spec.instructions(task)) if cfg.audio else None
         self.task = task
 
     def run(self, job: tuple[str, int]) -> EpisodeResult:
@@ -233,7 +242,7 @@ class _Worker:
             self._switch(task)
         env, cfg, steps = self.env, self.cfg, 0
         for attempt in range(MAX_TRIES):
-            seed = episode_seed(cfg.seed, task, index, attempt)
+            seed = episode_seed(cfg.seed, task, index, attempt, cfg.spec.eval_seed_base)
             env.set_rendering(False)
             _, acts, _, first = rollout(env, seed, cfg.stop_after)
             steps += len(acts)
@@ -252,7 +261,7 @@ class _Worker:
 _WORKER: _Worker | None = None
 
 
-def _init_worker(cfg: MetaWorldCollect) -> None:
+def _init_worker(cfg: CollectCmd) -> None:
     global _WORKER
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     _WORKER = _Worker(cfg)
@@ -263,7 +272,7 @@ def _run_job(job: tuple[str, int]) -> EpisodeResult:
     return _WORKER.run(job)
 
 
-def _results(cfg: MetaWorldCollect, jobs: Sequence[tuple[str, int]]) -> Generator[EpisodeResult, None, None]:
+def _results(cfg: CollectCmd, jobs: Sequence[tuple[str, int]]) -> Generator[EpisodeResult, None, None]:
     """Yields results in job order, from a process pool (``workers > 1``) or in this process."""
     if cfg.workers == 1 or len(jobs) <= 1:
         worker = _Worker(cfg)
@@ -283,38 +292,36 @@ def _results(cfg: MetaWorldCollect, jobs: Sequence[tuple[str, int]]) -> Generato
         pool.join()
 
 
-def _writer(cfg: MetaWorldCollect) -> Any:
+def _writer(cfg: CollectCmd) -> Any:
     """Opens (or resumes) the LeRobot v3.0 dataset at ``cfg.out`` for this configuration."""
-    import metaworld
+    from raea.datasets import LeRobotWriter
 
-    from raea.datasets.lerobot import LeRobotWriter
-    from raea.sim.metaworld import EMBODIMENT, FPS
-
+    spec = cfg.spec
     fingerprint = {
-        "generator": "raea collect metaworld",
-        "metaworld_version": getattr(metaworld, "__version__", "3.1.1"),
+        "generator": f"raea collect {spec.name}",
+        **spec.fingerprint(),
         "seed": cfg.seed,
-        "size": cfg.size,
+        "size": cfg.image_size,
         "stop_after": cfg.stop_after,
-        "max_steps": 500,
     }
+    size = cfg.image_size
     return LeRobotWriter(
         cfg.out,
-        embodiment=EMBODIMENT,
-        fps=FPS,
-        robot_type=ROBOT_TYPE,
-        source=SOURCE,
-        cameras={c: (cfg.size, cfg.size) for c in cfg.camera_list},
+        embodiment=spec.embodiment,
+        fps=spec.fps,
+        robot_type=spec.robot_type,
+        source=spec.source,
+        cameras={c: (size, size) for c in cfg.camera_list},
         depth=cfg.depth,
         pointcloud_points=cfg.pointcloud_points if cfg.pointcloud else None,
         audio=cfg.audio,
-        environment_state_dim=39,
+        environment_state_dim=spec.environment_state_dim,
         fingerprint=fingerprint,
     )
 
 
 def collect(
-    cfg: MetaWorldCollect, on_episode: Callable[[EpisodeResult], None] | None = None
+    cfg: CollectCmd, on_episode: Callable[[EpisodeResult], None] | None = None
 ) -> dict[str, TaskSummary]:
     """Collects ``cfg.episodes`` successful episodes per task into ``cfg.out``, resuming a previous run.
 
@@ -337,7 +344,7 @@ def collect(
                 else:
                     jobs.append((t, j))
         with (
-            tqdm(total=len(jobs), desc="collect", unit="ep", disable=not jobs) as bar,
+            tqdm(total=len(jobs), desc="collect", unit="ep", disable=not jobs or not cfg.progress) as bar,
             closing(_results(cfg, jobs)) as results,
         ):
             for res in results:
@@ -380,28 +387,9 @@ def format_summary(summary: dict[str, TaskSummary], seconds: float, out: Path) -
     return "\n".join(lines)
 
 
-def _run_metaworld(cfg: MetaWorldCollect) -> int:
+def run_collect(cfg: CollectCmd) -> int:
+    """Collects, prints the per-task summary and returns the exit status (1 if an episode was given up)."""
     start = time.perf_counter()
     summary = collect(cfg)
     print(format_summary(summary, time.perf_counter() - start, cfg.out))
     return 1 if any(s.gave_up for s in summary.values()) else 0
-
-
-def cli(argv: list[str], prog: str) -> int:
-    """Entry point of ``raea collect``; returns the exit status."""
-    from raea.datasets.lerobot import DatasetError
-
-    try:
-        cfg = tyro.extras.subcommand_cli_from_dict({"metaworld": MetaWorldCollect}, prog=prog, args=argv)
-        return _run_metaworld(cfg)
-    except (ValueError, DatasetError) as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return 2
-    except SystemExit as e:  # tyro: --help (0) or a bad flag / failed validation (2), already printed
-        return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
-    except KeyboardInterrupt:
-        print(
-            f"{prog}: interrupted; committed episodes are kept, rerun the same command to resume",
-            file=sys.stderr,
-        )
-        return 130

@@ -7,15 +7,17 @@ each instruction paraphrase, in varied voices and speaking rates, made here with
 
 from __future__ import annotations
 
-import difflib
 import os
 import shutil
 import subprocess
 import tempfile
-import wave
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
+
+from raea.datasets.audio import read_wav
+from raea.errors import UserError, suggest
 
 VOICES: tuple[str, ...] = ("en-us", "en-gb", "en-gb-scotland", "en-029", "en-gb-x-rp")
 """English espeak-ng voices that ship with espeak-ng-data (no MBROLA needed)."""
@@ -24,7 +26,7 @@ SPEEDS: tuple[int, ...] = (165, 140, 190, 155, 210)
 """Speaking rates in words per minute, cycled together with :data:`VOICES`."""
 
 
-class SpeechError(RuntimeError):
+class SpeechError(UserError):
     """espeak-ng is missing or failed; the message says what to do."""
 
 
@@ -58,9 +60,9 @@ def synthesize(text: str, voice: str = "en-us", speed: int = 165, pitch: int = 5
     if not text.strip():
         raise ValueError(f"cannot speak empty text {text!r}")
     if voice not in VOICES:
-        close = difflib.get_close_matches(voice, list(VOICES), n=2)
-        hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
-        raise ValueError(f"unknown espeak-ng voice {voice!r}.{hint} Known: {', '.join(VOICES)}")
+        raise ValueError(
+            f"unknown espeak-ng voice {voice!r}.{suggest(voice, VOICES)} Known: {', '.join(VOICES)}"
+        )
     if not 80 <= speed <= 450:
         raise ValueError(f"speed must be 80..450 words per minute, got {speed}")
     if not 0 <= pitch <= 99:
@@ -75,20 +77,9 @@ def synthesize(text: str, voice: str = "en-us", speed: int = 165, pitch: int = 5
             raise SpeechError(
                 f"espeak-ng failed (exit {proc.returncode}) for voice {voice!r}: {proc.stderr.strip()}"
             )
-        return _read_wav(path)
+        return read_wav(Path(path))
     finally:
         os.unlink(path)
-
-
-def _read_wav(path: str) -> tuple[int, np.ndarray]:
-    """Reads a 16-bit PCM WAV file into (sample_rate, mono float32)."""
-    with wave.open(path, "rb") as f:
-        rate, channels, width = f.getframerate(), f.getnchannels(), f.getsampwidth()
-        raw = f.readframes(f.getnframes())
-    if width != 2:
-        raise SpeechError(f"espeak-ng wrote {8 * width}-bit audio to {path}; expected 16-bit PCM")
-    pcm = np.frombuffer(raw, dtype="<i2").reshape(-1, channels).mean(axis=1)
-    return rate, (pcm / 32768.0).astype(np.float32)
 
 
 def speak_all(texts: Sequence[str], offset: int = 0) -> list[tuple[int, np.ndarray]]:

@@ -20,27 +20,26 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import tyro
 
 from raea.atomic import write_json_atomic
-from raea.encoders.spoken import INSTRUCTION_MODES
+from raea.datasets import EpisodeSource, open_dataset
+from raea.device import describe_machine, resolve_device
+from raea.encoders.spoken import check_instruction_mode
+from raea.errors import UserError
+from raea.policy.batch import check_query_mode
 from raea.policy.configuration_raea import (
     CROSS_ATTENTION_CHOICES,
     DEFAULT_VIDEO_FRAMES,
     STATUS_CHOICES,
     RAEAConfig,
-    _choice,
+    check_choice,
     parse_observation,
 )
 from raea.policy.modeling_raea import RAEAGenerator, param_count
-from raea.policy.policy import CONFIG_FILE, STATS_FILE, bank_identity, save_generator
-from raea.train.data import (
-    QUERY_MODES,
-    DemoBatchSource,
-    dataset_fingerprint,
-    demo_features,
-    demo_normalizer,
-)
+from raea.policy.policy import bank_identity, save_generator
+from raea.run import CONFIG_NAME, STATS_NAME, SUMMARY_NAME, RunConfig
+from raea.train.batches import DemoBatchSource
+from raea.train.features import dataset_fingerprint, demo_features, demo_normalizer
 from raea.train.trainer import TrainConfig, Trainer, get_preset
 from raea.train.validate import validate
 
@@ -77,16 +76,19 @@ class TrainCmd:
             "image+video" (pooled vectors of the past --video-frames frames, every --chunk steps back) or
             "image+pointcloud+video".
         video_frames: past frames of the "video" observation.
+        pointcloud_bounds: the workspace box the point-cloud encoder renders, "xmin,ymin,zmin,xmax,ymax,zmax"
+            in metres (default: the demos' suite's).
         val_demos: held-out demonstrations of the same tasks; after training, the action-chunk MSE on them
             (no query dropout) goes into train_summary.json as ``val_mse``. Choose settings on this, never
             on evaluation rollouts.
         batch_size: samples per step.
         d_model: generator width.
         lr: overrides the preset's learning rate.
-        cameras: cameras to use (default: all of the dataset's).
+        cameras: comma-separated cameras to use (default: all of the dataset's).
         cache_dir: feature cache root (default: $RAEA_CACHE/features or ~/.cache/raea/features).
         checkpoint_every: steps between checkpoints.
         threads: torch intra-op threads (2 = the machine's cores; 1 is faster when other jobs share them).
+        device: where the generator trains: cpu (default), cuda, cuda:N or auto.
         progress: show progress bars.
     """
 
@@ -107,39 +109,58 @@ class TrainCmd:
     instruction: str = "text"
     observation: str = "image"
     video_frames: int = DEFAULT_VIDEO_FRAMES
+    pointcloud_bounds: str | None = None
     val_demos: Path | None = None
     batch_size: int = 32
     d_model: int = 64
     lr: float | None = None
-    cameras: tuple[str, ...] | None = None
+    cameras: str | None = None
     cache_dir: Path | None = None
     checkpoint_every: int = 500
     threads: int = 2
+    device: str = "cpu"
     progress: bool = True
 
     def __post_init__(self) -> None:
         get_preset(self.preset)
-        _choice("--cross-attention", self.cross_attention, CROSS_ATTENTION_CHOICES)
-        _choice("--status", self.status, STATUS_CHOICES)
-        _choice("--query", self.query, QUERY_MODES)
-        _choice("--instruction", self.instruction, INSTRUCTION_MODES)
+        check_choice("--cross-attention", self.cross_attention, CROSS_ATTENTION_CHOICES)
+        check_choice("--status", self.status, STATUS_CHOICES)
+        check_query_mode(self.query, "--query")
+        check_instruction_mode(self.instruction, "--instruction")
         parse_observation(self.observation)
-        if self.video_frames < 1:
-            raise ValueError(f"--video-frames must be >= 1, got {self.video_frames}")
+        for name, value, low, high in (
+            ("--k", self.k, 0, 64),
+            ("--chunk", self.chunk, 1, 64),
+            ("--video-frames", self.video_frames, 1, 64),
+            ("--batch-size", self.batch_size, 1, 65_536),
+            ("--d-model", self.d_model, 4, 4096),
+            ("--checkpoint-every", self.checkpoint_every, 1, 10**9),
+            ("--threads", self.threads, 1, 256),
+            ("--steps", self.steps if self.steps is not None else 1, 1, 10**9),
+        ):
+            if not low <= value <= high:
+                raise UserError(f"{name} must be in {low}..{high}, got {value}")
         if not self.diversity >= -1.0:  # NaN fails too
-            raise ValueError(f"--diversity must be >= -1 (>= 1 turns the rule off), got {self.diversity}")
-        if self.k < 0:
-            raise ValueError(f"--k must be >= 0, got {self.k}")
+            raise UserError(f"--diversity must be >= -1 (>= 1 turns the rule off), got {self.diversity}")
         if not 0.0 <= self.fragment_dropout <= 1.0:
-            raise ValueError(f"--fragment-dropout must be in [0, 1], got {self.fragment_dropout}")
-        if self.steps is not None and self.steps < 1:
-            raise ValueError(f"--steps must be >= 1, got {self.steps}")
-        if not self.demos.exists():
-            raise FileNotFoundError(f"--demos {str(self.demos)!r} does not exist")
-        if self.val_demos is not None and not self.val_demos.exists():
-            raise FileNotFoundError(f"--val-demos {str(self.val_demos)!r} does not exist")
-        if self.bank is not None and self.k > 0 and not self.bank.exists():
-            raise FileNotFoundError(f"--bank {str(self.bank)!r} does not exist")
+            raise UserError(f"--fragment-dropout must be in [0, 1], got {self.fragment_dropout}")
+        if self.lr is not None and not 0.0 < self.lr < 10.0:
+            raise UserError(f"--lr must be in (0, 10), got {self.lr}")
+        for flag, path in (("--demos", self.demos), ("--val-demos", self.val_demos)):
+            if path is not None and not path.is_dir():
+                raise UserError(
+                    f"{flag} {str(path)!r} {'is not a folder' if path.exists() else 'does not exist'}"
+                )
+        if self.bank is not None and self.k > 0 and not self.bank.is_dir():
+            raise UserError(
+                f"--bank {str(self.bank)!r} {'is not a folder' if self.bank.exists() else 'does not exist'}"
+            )
+        if self.out.exists() and not self.out.is_dir():
+            raise UserError(f"--out {str(self.out)!r} exists and is not a folder")
+        if self.cameras is not None and not [c for c in self.cameras.split(",") if c.strip()]:
+            raise UserError(f"--cameras names no camera: {self.cameras!r}")
+        if self.pointcloud_bounds is not None:
+            parse_bounds(self.pointcloud_bounds)
 
     @property
     def retrieval(self) -> bool:
@@ -156,15 +177,6 @@ def _image_hw(dataset: Any, camera: str) -> list[int]:
     if ft and len(ft.get("shape", ())) == 3:
         return [int(ft["shape"][0]), int(ft["shape"][1])]
     return list(dataset.load_episode(0, cameras=[camera]).images[camera].shape[1:3])
-
-
-def _load_encoder(bank: Any | None) -> Any:
-    from raea.encoders import load_encoders
-
-    if bank is None:
-        return load_encoders(("text", "image"))
-    ident = bank.manifest["encoder"]
-    return load_encoders(("text", "image"), dim=int(ident["dim"]), seed=int(ident["seed"]))
 
 
 def _generator_config(cmd: TrainCmd, features: list, bank: Any | None, cameras: list[str]) -> RAEAConfig:
@@ -186,32 +198,30 @@ def _generator_config(cmd: TrainCmd, features: list, bank: Any | None, cameras: 
     )
 
 
-def _pointcloud_meta(dataset: Any, observation: str) -> dict[str, Any]:
-    """What the eval harness needs to give the policy point clouds like the demos' (points per cloud)."""
-    if "pointcloud" not in parse_observation(observation):
-        return {}
-    from raea.datasets.format import POINTCLOUD
+def _suite_of(dataset: EpisodeSource) -> str | None:
+    """The registered suite whose collections the dataset comes from (its source name), else ``None``."""
+    from raea.sim.base import suite_names
 
-    return {"pointcloud_points": int(dataset.features[POINTCLOUD]["shape"][0])}
+    return dataset.source if dataset.source in suite_names() else None
 
 
-def _run_meta(
-    cmd: TrainCmd, dataset: Any, cameras: list[str], features: list, bank: Any | None, encoder: Any, rcfg: Any
-) -> dict[str, Any]:
-    """config.json's fields besides the generator config (read by RAEAPolicy and the eval harness)."""
+def _run_config(
+    cmd: TrainCmd,
+    dataset: EpisodeSource,
+    cameras: list[str],
+    features: list,
+    bank: Any | None,
+    encoder: Any,
+    rcfg: Any,
+) -> RunConfig:
+    """config.json of the run, besides the generator config (read by RAEAPolicy and the eval harness)."""
     hw = _image_hw(dataset, cameras[0])
     tasks = sorted({f.task for f in features})
-    return {
-        "method": "raea" if bank is not None else "raea-noretrieval",
+    observation = parse_observation(cmd.observation)
+    extra: dict[str, Any] = {
         "retrieval": bank is not None,
-        "cameras": cameras,
-        "image_size": hw[0],
         "image_hw": hw,
-        "train_tasks": tasks,
-        "num_demos": len(features) // max(1, len(tasks)),
-        "demos_path": str(cmd.demos.resolve()),
         "dataset_fingerprint": dataset_fingerprint(dataset),
-        "bank_path": str(cmd.bank.resolve()) if bank is not None and cmd.bank is not None else None,
         "bank_identity": bank_identity(bank) if bank is not None else None,
         "encoder_identity": json.loads(json.dumps(encoder.identity())),
         "embodiment": dataset.embodiment.to_dict(),
@@ -219,32 +229,87 @@ def _run_meta(
         "query": cmd.query,
         "instruction": cmd.instruction,
         "observation": cmd.observation,
-        **_pointcloud_meta(dataset, cmd.observation),
         "n_action_steps": cmd.chunk,
-        "seed": cmd.seed,
         "train": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cmd).items()},
     }
+    points = None
+    if "pointcloud" in observation:
+        from raea.datasets.format import POINTCLOUD
+
+        points = int(dataset.features[POINTCLOUD]["shape"][0])
+        extra["pointcloud_bounds"] = [list(b) for b in _pointcloud_bounds(cmd, dataset)]
+    return RunConfig(
+        "raea",
+        method="raea" if bank is not None else "raea-noretrieval",
+        suite=_suite_of(dataset),
+        cameras=tuple(cameras),
+        image_size=hw[0],
+        pointcloud_points=points,
+        train_tasks=tuple(tasks),
+        num_demos=len(features) // max(1, len(tasks)),
+        seed=cmd.seed,
+        demos_path=cmd.demos.resolve(),
+        bank_path=cmd.bank.resolve() if bank is not None and cmd.bank is not None else None,
+        extra=extra,
+    )
+
+
+def parse_bounds(spec: str) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """``"xmin,ymin,zmin,xmax,ymax,zmax"`` -> ``((xmin, ymin, zmin), (xmax, ymax, zmax))``."""
+    try:
+        v = [float(x) for x in spec.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 6 or not all(lo < hi for lo, hi in zip(v[:3], v[3:], strict=True)):
+        raise UserError(
+            f"--pointcloud-bounds must be six numbers xmin,ymin,zmin,xmax,ymax,zmax with max > min, got {spec!r}"
+        )
+    return (v[0], v[1], v[2]), (v[3], v[4], v[5])
+
+
+def _pointcloud_bounds(cmd: TrainCmd, dataset: EpisodeSource) -> Any:
+    """The workspace box the point-cloud encoder renders: ``--pointcloud-bounds``, else the dataset's suite's."""
+    from raea.sim.base import get_suite
+
+    if cmd.pointcloud_bounds is not None:
+        return parse_bounds(cmd.pointcloud_bounds)
+    suite = _suite_of(dataset)
+    bounds = get_suite(suite).pointcloud_bounds if suite is not None else None
+    if bounds is None:
+        raise UserError(
+            f"--observation image+pointcloud: the demos {str(dataset.root)!r} come from source "
+            f"{dataset.source!r}, which is no registered suite with point-cloud bounds; give --pointcloud-bounds"
+        )
+    return bounds
 
 
 def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
     """Runs ``raea train``; ``encoder`` overrides the default frozen encoders (tests). Returns the summary."""
     from raea.bank import MemoryBank, Retriever, RetrieverConfig
-    from raea.datasets.lerobot import LeRobotDataset
-    from raea.encoders import default_cache_dir
+    from raea.encoders import default_cache_dir, encoders_for
 
     t0 = time.perf_counter()
-    dataset = LeRobotDataset(cmd.demos)
-    cameras = list(cmd.cameras or dataset.cameras)
+    device = resolve_device(cmd.device)
+    dataset = open_dataset(cmd.demos)
+    if len(dataset) == 0:
+        raise UserError(f"--demos {str(cmd.demos)!r} holds no episodes")
+    cameras = (
+        [c.strip() for c in cmd.cameras.split(",") if c.strip()] if cmd.cameras else list(dataset.cameras)
+    )
     bank = MemoryBank.open(cmd.bank) if cmd.retrieval and cmd.bank is not None else None
-    encoder = encoder if encoder is not None else _load_encoder(bank)
-    cache = cmd.cache_dir or default_cache_dir() / "features"
+    if encoder is None:
+        encoder = encoders_for(bank.manifest["encoder"] if bank is not None else None)
+    cache = Path(cmd.cache_dir or default_cache_dir() / "features")
+    observation = parse_observation(cmd.observation)
+    bounds = _pointcloud_bounds(cmd, dataset) if "pointcloud" in observation else None
     features = demo_features(
         dataset,
         encoder,
         cameras,
-        Path(cache),
+        cache,
         instruction=cmd.instruction,
-        observation=parse_observation(cmd.observation),
+        observation=observation,
+        pointcloud_bounds=bounds,
         progress=cmd.progress,
     )
     config = _generator_config(cmd, features, bank, cameras)
@@ -260,7 +325,7 @@ def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
         query=cmd.query,
         fragment_dropout=cmd.fragment_dropout,
     )
-    meta = _run_meta(cmd, dataset, cameras, features, bank, encoder, rcfg)
+    run = _run_config(cmd, dataset, cameras, features, bank, encoder, rcfg)
     t_features = time.perf_counter() - t0
     torch.manual_seed(cmd.seed)
     generator = RAEAGenerator(config)
@@ -273,16 +338,15 @@ def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
         checkpoint_every=cmd.checkpoint_every,
         threads=cmd.threads,
         progress=cmd.progress,
+        device=device,
     )
 
     def write_extra(folder: Path) -> None:
-        normalizer.save(folder / STATS_FILE)
-        write_json_atomic(
-            folder / CONFIG_FILE, {**meta, "policy_type": "raea", "generator": config.to_dict()}
-        )
+        normalizer.save(folder / STATS_NAME)
+        write_json_atomic(folder / CONFIG_NAME, run.with_updates(generator=config.to_dict()).to_json())
 
     result = Trainer(generator, source, tc, cmd.out, write_extra=write_extra).train()
-    save_generator(cmd.out, generator, normalizer, meta)
+    save_generator(cmd.out, generator, normalizer, run)
     val = {}
     if cmd.val_demos is not None:
         val = validate(
@@ -292,9 +356,10 @@ def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
             encoder,
             cameras,
             cmd.val_demos,
-            Path(cache),
+            cache,
             query=cmd.query,
             instruction=cmd.instruction,
+            pointcloud_bounds=bounds,
             seed=cmd.seed,
             train_demos=dataset,
             progress=cmd.progress,
@@ -311,18 +376,18 @@ def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
         "params": param_count(generator),
         "feature_seconds": t_features,
         "total_seconds": time.perf_counter() - t0,
-        "machine": "2-core CPU container",
+        "machine": describe_machine(),
+        "device": device,
     }
-    write_json_atomic(cmd.out / "train_summary.json", summary)
+    write_json_atomic(cmd.out / SUMMARY_NAME, summary)
     return summary
 
 
-def cli(argv: list[str], prog: str) -> int:
-    """Entry point of ``raea train``."""
-    cmd = tyro.cli(TrainCmd, args=argv, prog=prog)
+def train(cmd: TrainCmd) -> int:
+    """The ``raea train`` stage: trains, prints a short summary and where the run is; returns 0."""
     summary = run_training(cmd)
     print(
         json.dumps({k: summary[k] for k in ("step", "loss_ema", "samples_per_s", "total_seconds")}, indent=2)
     )
-    print(f"wrote {cmd.out / 'model.safetensors'} and {cmd.out / 'config.json'}")
+    print(f"wrote {cmd.out / 'model.safetensors'} and {cmd.out / CONFIG_NAME}")
     return 0

@@ -8,12 +8,13 @@ recipe with lr 1e-3, which trains the small CPU-sized generator far faster in a 
 Training is seeded and resumable bit-exactly: batches are a pure function of ``(seed, step)`` (see
 :class:`BatchSource`), and a checkpoint holds model, optimiser, scheduler, RNG states and step. Checkpoints
 are folders ``RUN/checkpoints/step-XXXXXXXX/`` written to a temporary folder and renamed into place, with
-``RUN/checkpoints/latest`` naming the newest one.
+``RUN/checkpoints/latest`` naming the newest one. Nothing in a checkpoint can run code when it is loaded:
+tensors (weights, optimiser moments, RNG states) are safetensors files and everything else is JSON.
 """
 
 from __future__ import annotations
 
-import difflib
+import json
 import os
 import random
 import shutil
@@ -26,15 +27,19 @@ from typing import Protocol
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 from raea.atomic import write_text_atomic
+from raea.errors import UserError, suggest
+from raea.run import CHECKPOINTS_DIR, MODEL_NAME, RunError, load_state_dict_checked, read_safetensors
 
-CHECKPOINTS = "checkpoints"
-MODEL_FILE = "model.safetensors"
-STATE_FILE = "training_state.pt"
+STATE_TENSORS = "training_state.safetensors"
+"""Optimiser moments and RNG states of a checkpoint."""
+STATE_JSON = "training_state.json"
+"""Step, optimiser hyper-parameters, scheduler, the rest of the RNG states and the loss history; written
+after :data:`STATE_TENSORS`, so a checkpoint folder with it is complete."""
 
 
 @dataclass(frozen=True)
@@ -56,9 +61,9 @@ PRESETS: dict[str, OptimPreset] = {
 def get_preset(name: str) -> OptimPreset:
     """The preset called ``name``; an unknown name is a ``ValueError`` with a close match."""
     if name not in PRESETS:
-        close = difflib.get_close_matches(name, list(PRESETS), n=1)
-        hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"unknown optimiser preset {name!r}; choose from {list(PRESETS)}.{hint}")
+        raise UserError(
+            f"unknown optimiser preset {name!r}; choose from {list(PRESETS)}.{suggest(name, PRESETS)}"
+        )
     return PRESETS[name]
 
 
@@ -77,6 +82,7 @@ class TrainConfig:
         log_every: steps between TensorBoard scalars.
         threads: torch intra-op threads.
         progress: show a tqdm bar.
+        device: where the model trains (``"cpu"``, ``"cuda"``, ``"cuda:N"``).
     """
 
     preset: str = "cpu"
@@ -89,15 +95,16 @@ class TrainConfig:
     log_every: int = 10
     threads: int = 2
     progress: bool = True
+    device: str = "cpu"
 
     def __post_init__(self) -> None:
         get_preset(self.preset)
         for name in ("steps", "batch_size", "checkpoint_every", "keep_checkpoints", "log_every", "threads"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
-                raise ValueError(f"TrainConfig.{name} must be an integer >= 1, got {value!r}")
+                raise UserError(f"TrainConfig.{name} must be an integer >= 1, got {value!r}")
         if self.lr is not None and not self.lr > 0:
-            raise ValueError(f"TrainConfig.lr must be > 0, got {self.lr!r}")
+            raise UserError(f"TrainConfig.lr must be > 0, got {self.lr!r}")
 
     @property
     def optim(self) -> OptimPreset:
@@ -162,7 +169,8 @@ class Trainer:
         write_extra: called with each checkpoint folder to add files (config.json, stats) to it.
         tensorboard: write TensorBoard scalars to ``run_dir/tb``.
         """
-        self.model, self.source, self.config = model, source, config
+        self.device = torch.device(config.device)
+        self.model, self.source, self.config = model.to(self.device), source, config
         self.run_dir = Path(run_dir)
         self.write_extra = write_extra
         self.tensorboard = tensorboard
@@ -213,7 +221,9 @@ class Trainer:
         }
 
     def _one_step(self) -> dict[str, float]:
-        batch = self.source.batch(self.step, self.config.batch_size)
+        batch = {
+            k: v.to(self.device) for k, v in self.source.batch(self.step, self.config.batch_size).items()
+        }
         loss, info = self.model(batch)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"loss is {float(loss)} at step {self.step}; check the data and the lr")
@@ -238,22 +248,16 @@ class Trainer:
 
     def save_checkpoint(self) -> Path:
         """Writes ``run_dir/checkpoints/step-XXXXXXXX`` atomically and points ``latest`` at it."""
-        root = self.run_dir / CHECKPOINTS
+        root = self.run_dir / CHECKPOINTS_DIR
         root.mkdir(parents=True, exist_ok=True)
         final = root / f"step-{self.step:08d}"
         tmp = Path(tempfile.mkdtemp(dir=root, prefix=".tmp-"))
         try:
-            save_file({k: v.contiguous() for k, v in self.model.state_dict().items()}, str(tmp / MODEL_FILE))
-            state = {
-                "step": self.step,
-                "optimizer": self.optimizer.state_dict(),
-                "scheduler": self.scheduler.state_dict(),
-                "torch_rng": torch.get_rng_state(),
-                "numpy_rng": np.random.get_state(legacy=False),
-                "python_rng": random.getstate(),
-                "history": self.history,
-            }
-            torch.save(state, tmp / STATE_FILE)
+            weights = {k: v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
+            save_file(weights, str(tmp / MODEL_NAME))
+            tensors, state = _training_state(self)
+            save_file(tensors, str(tmp / STATE_TENSORS))
+            (tmp / STATE_JSON).write_text(json.dumps(state))
             if self.write_extra is not None:
                 self.write_extra(tmp)
             if final.exists():
@@ -267,16 +271,51 @@ class Trainer:
         return final
 
     def load_checkpoint(self, folder: Path) -> None:
-        """Restores model, optimiser, scheduler, RNG states and step from a checkpoint folder."""
-        self.model.load_state_dict(load_file(str(folder / MODEL_FILE)))
-        state = torch.load(folder / STATE_FILE, weights_only=False)
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
-        torch.set_rng_state(state["torch_rng"])
-        np.random.set_state(state["numpy_rng"])
-        random.setstate(state["python_rng"])
-        self.step = int(state["step"])
-        self.history = list(state["history"])
+        """Restores model, optimiser, scheduler, RNG states and step from a checkpoint folder.
+
+        Raises:
+            RunError: a file of the checkpoint is missing, corrupt or does not fit the model.
+        """
+        load_state_dict_checked(self.model, folder / MODEL_NAME)
+        tensors = read_safetensors(folder / STATE_TENSORS)
+        try:
+            state = json.loads((folder / STATE_JSON).read_text())
+            optim = {
+                "state": {
+                    int(i): {k: tensors[f"optim.{i}.{k}"] if k in names else other[k] for k in keys}
+                    for i, keys, names, other in state["optim"]
+                },
+                "param_groups": state["param_groups"],
+            }
+            self.optimizer.load_state_dict(optim)
+            self.scheduler.load_state_dict(state["scheduler"])
+            torch.set_rng_state(tensors["rng.torch"])
+            if "rng.cuda" in tensors and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(list(tensors["rng.cuda"]))
+            np.random.set_state(
+                {
+                    "bit_generator": "MT19937",
+                    "state": {
+                        "key": tensors["rng.numpy"].numpy().astype(np.uint32),
+                        "pos": state["numpy_pos"],
+                    },
+                    "has_gauss": state["numpy_has_gauss"],
+                    "gauss": state["numpy_gauss"],
+                }
+            )
+            random.setstate(
+                (
+                    state["python_version"],
+                    tuple(int(x) for x in tensors["rng.python"].tolist()),
+                    state["python_gauss"],
+                )
+            )
+            self.step = int(state["step"])
+            self.history = [float(x) for x in state["history"]]
+        except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError, RuntimeError) as e:
+            raise RunError(
+                f"checkpoint {folder} is incomplete or corrupt ({type(e).__name__}: {e}); delete it to restart"
+            ) from e
 
     def _prune(self, root: Path) -> None:
         folders = sorted(p for p in root.glob("step-*") if p.is_dir())
@@ -284,15 +323,47 @@ class Trainer:
             shutil.rmtree(old, ignore_errors=True)
 
 
+def _training_state(trainer: Trainer) -> tuple[dict[str, torch.Tensor], dict]:
+    """A trainer's optimiser, scheduler and RNG states split into tensors (safetensors) and JSON values."""
+    optim = trainer.optimizer.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    per_param = []
+    for i, per in optim["state"].items():
+        names = [k for k, v in per.items() if isinstance(v, torch.Tensor)]
+        for k in names:
+            tensors[f"optim.{i}.{k}"] = per[k].detach().cpu().contiguous()
+        per_param.append([int(i), list(per), names, {k: v for k, v in per.items() if k not in names}])
+    tensors["rng.torch"] = torch.get_rng_state()
+    if torch.cuda.is_available() and trainer.device.type == "cuda":
+        tensors["rng.cuda"] = torch.stack(torch.cuda.get_rng_state_all())
+    np_state = np.random.get_state(legacy=False)
+    tensors["rng.numpy"] = torch.from_numpy(np.asarray(np_state["state"]["key"], np.int64))
+    py_version, py_state, py_gauss = random.getstate()
+    tensors["rng.python"] = torch.tensor(py_state, dtype=torch.int64)
+    state = {
+        "step": trainer.step,
+        "optim": per_param,
+        "param_groups": optim["param_groups"],
+        "scheduler": trainer.scheduler.state_dict(),
+        "numpy_pos": int(np_state["state"]["pos"]),
+        "numpy_has_gauss": int(np_state["has_gauss"]),
+        "numpy_gauss": float(np_state["gauss"]),
+        "python_version": py_version,
+        "python_gauss": py_gauss,
+        "history": trainer.history,
+    }
+    return tensors, state
+
+
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
     """The newest complete checkpoint folder of ``run_dir``, or ``None``."""
-    root = Path(run_dir) / CHECKPOINTS
+    root = Path(run_dir) / CHECKPOINTS_DIR
     pointer = root / "latest"
     if pointer.is_file():
         folder = root / pointer.read_text().strip()
-        if (folder / STATE_FILE).is_file():
+        if (folder / STATE_JSON).is_file():
             return folder
-    folders = sorted(p for p in root.glob("step-*") if (p / STATE_FILE).is_file())
+    folders = sorted(p for p in root.glob("step-*") if (p / STATE_JSON).is_file())
     return folders[-1] if folders else None
 
 

@@ -11,21 +11,20 @@ their collection seed (below the evaluation seeds), since a lower held-out error
 
 from __future__ import annotations
 
-import json
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import tyro
-
-from raea.eval.policies import LeakageError
+from raea.datasets import open_dataset
+from raea.errors import UserError
 from raea.policy.configuration_raea import parse_observation
-from raea.train.data import DemoBatchSource, demo_features, validation_mse
+from raea.run import read_run_config
+from raea.train.batches import DemoBatchSource, validation_mse
+from raea.train.features import demo_features
 
 
 def check_held_out(train: Any, val: Any) -> None:
-    """Raises ``ValueError`` if the two datasets share an episode (same task and collection seed)."""
+    """Raises :class:`~raea.errors.UserError` if the two datasets share an episode (same task and seed)."""
 
     def keys(ds: Any) -> set[tuple[str, int]]:
         metas = map(ds.episode_meta, range(len(ds)))
@@ -33,7 +32,7 @@ def check_held_out(train: Any, val: Any) -> None:
 
     leaked = sorted(keys(train) & keys(val), key=str)
     if leaked:
-        raise ValueError(
+        raise UserError(
             f"the validation demos share (task, seed) episode(s) {leaked[:5]} with the training demos"
         )
 
@@ -49,6 +48,7 @@ def validate(
     *,
     query: str = "both",
     instruction: str = "text",
+    pointcloud_bounds: Any = None,
     seed: int = 0,
     train_demos: Any | None = None,
     progress: bool = True,
@@ -59,16 +59,15 @@ def validate(
         generator, normalizer, retriever, encoder, cameras: the run's parts (``retriever`` None for k = 0).
         val_demos: LeRobot dataset of held-out demonstrations.
         cache: feature cache root.
-        query: the run's retrieval query mode; instruction: its instruction modality; seed: picks the instruction paraphrase of each sample.
+        query: the run's retrieval query mode; instruction: its instruction modality; pointcloud_bounds:
+            its point-cloud workspace box; seed: picks the instruction paraphrase of each sample.
         train_demos: the training dataset, to refuse validation demos that overlap it.
         progress: show the feature-caching bar.
 
     Raises:
-        ValueError: the validation demos share an episode with ``train_demos``.
+        UserError: the validation demos share an episode with ``train_demos``.
     """
-    from raea.datasets.lerobot import LeRobotDataset
-
-    val_ds = LeRobotDataset(val_demos)
+    val_ds = open_dataset(val_demos)
     if train_demos is not None:
         check_held_out(train_demos, val_ds)
     features = demo_features(
@@ -78,6 +77,7 @@ def validate(
         Path(cache),
         instruction=instruction,
         observation=parse_observation(generator.config.observation),
+        pointcloud_bounds=pointcloud_bounds,
         progress=progress,
     )
     source = DemoBatchSource(
@@ -97,20 +97,16 @@ def validate_run(
 
     ``encoder`` overrides the run's frozen encoders (tests); its identity must match the saved one.
     """
-    from raea.datasets.lerobot import LeRobotDataset
     from raea.encoders import default_cache_dir
     from raea.policy.policy import RAEAPolicy
 
-    meta = (
-        json.loads((Path(run) / "config.json").read_text()) if (Path(run) / "config.json").is_file() else {}
-    )
-    if meta.get("policy_type") != "raea":
-        raise ValueError(
-            f"{run}: not a 'raea train' run (policy_type {meta.get('policy_type')!r}); baselines have no validation pass"
+    cfg = read_run_config(run)
+    if cfg.policy_type != "raea":
+        raise UserError(
+            f"{run}: not a 'raea train' run (policy_type {cfg.policy_type!r}); baselines have no validation pass"
         )
-    policy = RAEAPolicy.from_pretrained(run, encoder=encoder)
-    demos = meta.get("demos_path")
-    train = LeRobotDataset(demos) if demos and Path(demos).exists() else None
+    policy = RAEAPolicy.from_run(cfg, encoder=encoder)
+    train = open_dataset(cfg.demos_path) if cfg.demos_path is not None and cfg.demos_path.exists() else None
     return validate(
         policy.generator,
         policy.normalizer,
@@ -120,8 +116,9 @@ def validate_run(
         val_demos,
         cache_dir or default_cache_dir() / "features",
         query=policy.query_mode,
-        instruction=str(meta.get("instruction", "text")),
-        seed=int(meta.get("seed", 0)),
+        instruction=policy.instruction_mode,
+        pointcloud_bounds=policy.pointcloud_bounds,
+        seed=cfg.seed,
         train_demos=train,
         progress=progress,
     )
@@ -133,29 +130,31 @@ def validation_rollouts(
     """Rolls a run out from ``n`` validation starts per task of its held-out demos (closed-loop validation).
 
     The starts are those of the held-out demos' collection seed (``raea collect ... --seed S``,
-    :func:`raea.eval.validation_seeds`): the held-out demos' own starts, then unused ones of that seed.
+    :func:`raea.eval.rollout.validation_seeds`): the held-out demos' own starts, then unused ones of that seed.
     They are below the evaluation seeds; the leakage guard keeps the run's training demos out.
 
     Returns:
         ``{"per_task": {task: {"successes", "n", "env_seeds"}}, "successes", "n", "success_rate", "seed_base"}``.
     """
-    from raea.datasets.lerobot import LeRobotDataset
-    from raea.eval import rollout_from_seeds, validation_seeds
+    from raea.eval.rollout import rollout_from_seeds, validation_seeds
 
-    if n < 1:
-        raise ValueError(f"--rollouts must be >= 1, got {n}")
-    ds = LeRobotDataset(val_demos)
+    if not 1 <= n <= 10_000:
+        raise UserError(f"--rollouts must be in 1..10000, got {n}")
+    ds = open_dataset(val_demos)
     base = ((ds.raea or {}).get("fingerprint") or {}).get("seed")
     if not isinstance(base, int):
-        raise ValueError(
+        raise UserError(
             f"{val_demos}: the held-out demos record no collection seed (meta/raea.json fingerprint.seed); "
             "validation rollouts need demos made by 'raea collect'"
         )
+    suite = read_run_config(run).suite
+    if suite is None:
+        raise UserError(f"{run}: the run records no suite; validation rollouts need its simulator")
     tasks = sorted({str(ds.episode_meta(i)["task"]) for i in range(len(ds))})
     per_task: dict[str, dict[str, Any]] = {}
     total = count = 0
     for task in tasks:
-        seeds = validation_seeds(task, n, base)
+        seeds = validation_seeds(suite, task, n, base)
         recs = rollout_from_seeds(run, task, seeds, workers=workers, progress=progress)
         wins = sum(r.success for r in recs)
         per_task[task] = {"successes": wins, "n": len(recs), "env_seeds": seeds}
@@ -191,21 +190,26 @@ class ValidateCmd:
     workers: int = 2
     progress: bool = True
 
+    def __post_init__(self) -> None:
+        for path, flag in ((self.policy, "--policy"), (self.demos, "--demos")):
+            if not path.is_dir():
+                raise UserError(
+                    f"{flag} {str(path)!r} {'is not a folder' if path.exists() else 'does not exist'}"
+                )
+        if not 0 <= self.rollouts <= 10_000:
+            raise UserError(f"--rollouts must be in 0..10000, got {self.rollouts}")
+        if not 1 <= self.workers <= 64:
+            raise UserError(f"--workers must be in 1..64, got {self.workers}")
 
-def cli(argv: list[str], prog: str) -> int:
-    """Entry point of ``raea validate``: prints the metrics as JSON."""
-    try:
-        cmd = tyro.cli(ValidateCmd, args=argv, prog=prog)
-        for path, what in ((cmd.policy, "--policy"), (cmd.demos, "--demos")):
-            if not path.exists():
-                raise FileNotFoundError(f"{what} {str(path)!r} does not exist")
-        out = validate_run(cmd.policy, cmd.demos, cmd.cache_dir, cmd.progress)
-        if cmd.rollouts:
-            out["val_rollouts"] = validation_rollouts(
-                cmd.policy, cmd.demos, cmd.rollouts, cmd.workers, cmd.progress
-            )
-        print(json.dumps(out, indent=2))
-        return 0
-    except (ValueError, FileNotFoundError, LeakageError) as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return 2
+
+def run_validate(cmd: ValidateCmd) -> int:
+    """The ``raea validate`` stage: prints the metrics as JSON; returns 0."""
+    import json
+
+    out = validate_run(cmd.policy, cmd.demos, cmd.cache_dir, cmd.progress)
+    if cmd.rollouts:
+        out["val_rollouts"] = validation_rollouts(
+            cmd.policy, cmd.demos, cmd.rollouts, cmd.workers, cmd.progress
+        )
+    print(json.dumps(out, indent=2))
+    return 0

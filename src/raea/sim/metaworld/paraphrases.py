@@ -9,7 +9,8 @@ Task names themselves are not used as sentences.
 
 from __future__ import annotations
 
-import difflib
+from raea.errors import suggest
+from raea.sim.base import SimError
 
 INSTRUCTIONS: dict[str, tuple[str, ...]] = {
     "assembly-v3": (
@@ -373,11 +374,11 @@ def instructions(task: str) -> tuple[str, ...]:
         task: a task name such as ``"drawer-open-v3"``.
 
     Raises:
-        ValueError: for an unknown task (the message suggests close matches).
+        SimError: for an unknown task (the message suggests a close match).
     """
     try:
         return INSTRUCTIONS[task]
     except KeyError:
-        close = difflib.get_close_matches(task, list(INSTRUCTIONS), n=3)
-        hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
-        raise ValueError(f"no instructions for unknown Meta-World task {task!r}.{hint}") from None
+        raise SimError(
+            f"no instructions for unknown Meta-World task {task!r}.{suggest(task, INSTRUCTIONS)}"
+        ) from None

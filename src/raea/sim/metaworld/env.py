@@ -9,54 +9,44 @@ proprioception (hand xyz + gripper opening) and the raw 39-d state.
 
 from __future__ import annotations
 
-import difflib
-import os
-import subprocess
-import sys
 import warnings
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
+from raea.errors import suggest
 from raea.schema import EmbodimentSpec
+from raea.sim.base import SimError
 
+# mujoco_render picks the GL backend before MuJoCo, which metaworld imports, is loaded
+# isort: off
+from raea.sim.mujoco_render import backproject, crop_and_sample, fast_renderer, focal_length, mujoco
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+from metaworld.policies import ENV_POLICY_MAP
 
-def _configure_gl() -> None:
-    """Picks the offscreen GL backend before MuJoCo is imported: EGL, else OSMesa.
-
-    A user's ``MUJOCO_GL`` is respected. Otherwise EGL is probed once in a subprocess (a failed EGL
-    context cannot be undone in-process); the choice is stored in ``os.environ`` so that worker
-    processes inherit it without probing again.
-    """
-    if os.environ.get("MUJOCO_GL") or "mujoco" in sys.modules:
-        return
-    probe = "import mujoco; c = mujoco.GLContext(8, 8); c.make_current(); c.free()"
-    env = {**os.environ, "MUJOCO_GL": "egl"}
-    try:
-        ok = (
-            subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, timeout=60).returncode
-            == 0
-        )
-    except (OSError, subprocess.TimeoutExpired):
-        ok = False
-    os.environ["MUJOCO_GL"] = "egl" if ok else "osmesa"
-
-
-_configure_gl()
-
-import mujoco  # noqa: E402  (must follow _configure_gl)
-from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # noqa: E402
-from metaworld.policies import ENV_POLICY_MAP  # noqa: E402
+# isort: on
 
 ALL_TASKS: tuple[str, ...] = tuple(sorted(ALL_V3_ENVIRONMENTS))
 """The 50 Meta-World v3 task names, e.g. ``"drawer-open-v3"``."""
 
-SUITES: dict[str, tuple[str, ...]] = {
-    "r3m5": ("assembly-v3", "bin-picking-v3", "button-press-topdown-v3", "drawer-open-v3", "hammer-v3"),
-    "all": ALL_TASKS,
-}
-"""Named task sets: ``r3m5`` is the DESIGN.md evaluation suite (R3M's five tasks)."""
+R3M5: tuple[str, ...] = (
+    "assembly-v3",
+    "bin-picking-v3",
+    "button-press-topdown-v3",
+    "drawer-open-v3",
+    "hammer-v3",
+)
+"""The five tasks R3M evaluates on, which the paper compares against: the default evaluation set."""
+
+REGENT_HELD_OUT: tuple[str, ...] = (
+    "bin-picking-v3",
+    "box-close-v3",
+    "door-lock-v3",
+    "door-unlock-v3",
+    "hand-insert-v3",
+)
+"""The five tasks REGENT holds out of its 45 training tasks (its unseen-task evaluation)."""
 
 EVAL_SEED_BASE: int = 1_000_000_000
 """Evaluation seeds are ``EVAL_SEED_BASE + i``; demonstration seeds are always below it."""
@@ -72,9 +62,17 @@ CAMERAS: tuple[str, ...] = (
 )
 """Cameras defined in Meta-World's Sawyer scene."""
 
+DEFAULT_CAMERAS: tuple[str, ...] = ("corner", "topview")
+
 WORKSPACE_LOW = np.array([-0.6, 0.2, 0.005], dtype=np.float32)
 WORKSPACE_HIGH = np.array([0.6, 1.1, 0.8], dtype=np.float32)
 """World-frame box (metres) that point clouds are cropped to: the table top above its surface."""
+
+POINTCLOUD_BOUNDS: tuple[tuple[float, float, float], tuple[float, float, float]] = (
+    (-0.6, 0.2, -0.05),
+    (0.6, 1.1, 0.55),
+)
+"""World-frame box around the table top and the reach of the Sawyer arm that the point-cloud encoder renders."""
 
 EMBODIMENT = EmbodimentSpec(
     name="sawyer-metaworld",
@@ -86,94 +84,36 @@ EMBODIMENT = EmbodimentSpec(
 FPS: float = 80.0
 """Meta-World's control frequency (frame_skip 5 x 2.5 ms)."""
 
+MAX_STEPS: int = 500
+"""Meta-World's step limit."""
 
-def _unknown(kind: str, name: str, known: Sequence[str], listing: str | None = None) -> ValueError:
-    close = difflib.get_close_matches(name, list(known), n=3)
-    hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
-    return ValueError(f"unknown {kind} {name!r}.{hint} Known: {listing or ', '.join(known)}")
-
-
-_TASK_LISTING = f"suites {', '.join(SUITES)} and the {len(ALL_TASKS)} tasks in raea.sim.metaworld.ALL_TASKS"
+STATE_DIM: int = 39
+"""Size of Meta-World's state vector (hand, gripper, objects, goal)."""
 
 
-def resolve_tasks(spec: str) -> list[str]:
-    """Turns a comma-separated task spec into task names, in order and without duplicates.
-
-    Args:
-        spec: task names (``"drawer-open-v3,hammer-v3"``), ``"all"``, or suite names (``"r3m5"``);
-            items may be mixed.
-
-    Returns:
-        The task names.
-
-    Raises:
-        ValueError: for an empty spec or an unknown name (the message suggests close matches).
-    """
-    items = [s.strip() for s in spec.split(",") if s.strip()]
-    if not items:
-        raise ValueError(f"no tasks given in {spec!r}; name tasks, a suite ({', '.join(SUITES)}) or 'all'")
-    out: list[str] = []
-    for item in items:
-        if item in SUITES:
-            names: Sequence[str] = SUITES[item]
-        elif item in ALL_V3_ENVIRONMENTS:
-            names = [item]
-        else:
-            raise _unknown("Meta-World task or suite", item, [*SUITES, *ALL_TASKS], _TASK_LISTING)
-        out += [n for n in names if n not in out]
-    return out
+def check_task(task: str) -> str:
+    """``task`` if it is a Meta-World v3 task, else :class:`SimError` with a close match."""
+    if task not in ALL_V3_ENVIRONMENTS:
+        raise SimError(f"unknown Meta-World task {task!r}.{suggest(task, ALL_TASKS)}")
+    return task
 
 
-def resolve_cameras(spec: str | Sequence[str]) -> list[str]:
-    """Validates camera names (a comma-separated string or a sequence); unknown -> ValueError."""
-    items = [s.strip() for s in spec.split(",")] if isinstance(spec, str) else [str(s) for s in spec]
-    items = [s for s in items if s]
-    if not items:
-        raise ValueError(f"no cameras given in {spec!r}; choose from {', '.join(CAMERAS)}")
-    for cam in items:
-        if cam not in CAMERAS:
-            raise _unknown("camera", cam, CAMERAS)
-    if len(set(items)) != len(items):
-        raise ValueError(f"camera list {items} names a camera twice")
-    return items
+class MetaWorldExpert:
+    """Meta-World's scripted policy for one task (``metaworld.policies``), acting on ``obs["state"]``."""
 
+    def __init__(self, task: str) -> None:
+        policy_cls: Any = ENV_POLICY_MAP[check_task(task)]  # the map is typed with the abstract base
+        self._policy = policy_cls()
 
-def _intrinsics(model: Any, cam_id: int, size: int) -> float:
-    """Focal length in pixels of a square ``size`` render of camera ``cam_id``."""
-    fovy = float(model.cam_fovy[cam_id])
-    return 0.5 * size / np.tan(np.deg2rad(fovy) / 2.0)
+    def reset(self) -> None:
+        """Meta-World's experts are stateless."""
 
-
-def backproject(depth: np.ndarray, focal: float, cam_pos: np.ndarray, cam_mat: np.ndarray) -> np.ndarray:
-    """Back-projects a raw (not flipped) MuJoCo depth map to world-frame points.
-
-    Args:
-        depth: ``(H, W)`` distances along the optical axis in metres, as MuJoCo renders them.
-        focal: focal length in pixels.
-        cam_pos: ``(3,)`` camera position (``data.cam_xpos``).
-        cam_mat: ``(3, 3)`` camera orientation (``data.cam_xmat`` reshaped); columns are the camera's
-            x (right), y (up) and z (backwards) axes in the world frame.
-
-    Returns:
-        ``(H * W, 3)`` float32 points.
-    """
-    h, w = depth.shape
-    u = (np.arange(w, dtype=np.float32) + 0.5 - w / 2.0) / focal
-    v = (np.arange(h, dtype=np.float32) + 0.5 - h / 2.0) / focal
-    uu, vv = np.meshgrid(u, v)
-    d = depth.astype(np.float32)
-    cam = np.stack([uu * d, -vv * d, -d], axis=-1).reshape(-1, 3)  # (H*W, 3) camera frame
-    return (cam @ cam_mat.T.astype(np.float32) + cam_pos.astype(np.float32)).astype(np.float32)
-
-
-def crop_and_sample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Keeps points inside the workspace box and draws exactly ``n`` of them (with replacement if few)."""
-    inside = np.all((points >= WORKSPACE_LOW) & (points <= WORKSPACE_HIGH), axis=1)
-    kept = points[inside]
-    if len(kept) == 0:
-        return np.zeros((n, 3), np.float32)
-    idx = rng.choice(len(kept), size=n, replace=len(kept) < n)
-    return np.ascontiguousarray(kept[np.sort(idx)], dtype=np.float32)
+    def act(self, obs: dict) -> np.ndarray:
+        """The expert's action, clipped to the action space, as float32."""
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "Constant(s) may be too high" on every call
+            action = self._policy.get_action(np.asarray(obs["state"], dtype=np.float64))
+        return np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
 
 
 class MetaWorldEnv:
@@ -190,7 +130,7 @@ class MetaWorldEnv:
         render: render images at all; ``False`` gives state-only observations (fast).
     """
 
-    max_steps: int = 500
+    max_steps: int = MAX_STEPS
 
     def __init__(
         self,
@@ -202,41 +142,26 @@ class MetaWorldEnv:
         pointcloud_points: int = 1024,
         render: bool = True,
     ) -> None:
-        if task not in ALL_V3_ENVIRONMENTS:
-            raise _unknown("Meta-World task", task, ALL_TASKS, _TASK_LISTING)
+        check_task(task)
         if not 8 <= size <= 2048:
-            raise ValueError(f"image size must be in 8..2048 pixels, got {size}")
+            raise SimError(f"image size must be in 8..2048 pixels, got {size}")
         if pointcloud_points < 1:
-            raise ValueError(f"pointcloud_points must be >= 1, got {pointcloud_points}")
+            raise SimError(f"pointcloud_points must be >= 1, got {pointcloud_points}")
         if not render and (depth or pointcloud):
-            raise ValueError(f"depth={depth} / pointcloud={pointcloud} need render=True")
+            raise SimError(f"depth={depth} / pointcloud={pointcloud} need render=True")
         self.task = task
-        self.cameras = resolve_cameras(cameras) if render else []
+        self.cameras = _check_cameras(cameras) if render else []
         self.size, self.depth, self.pointcloud = size, depth, pointcloud
         self.pointcloud_points = pointcloud_points
         self._env = self._make_env(task)
-        policy_cls: Any = ENV_POLICY_MAP[task]  # concrete per task; the map is typed with the abstract base
-        self._policy = policy_cls()
+        self._expert = MetaWorldExpert(task)
         self._seed = 0
         self._steps = 0
         self._renderer: mujoco.Renderer | None = None
         self._render_enabled = render
         self._upside_down: dict[str, bool] = {}
         if render:
-            model = self._env.model
-            model.vis.quality.offsamples = 0
-            model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), size)
-            model.vis.global_.offheight = max(int(model.vis.global_.offheight), size)
-            try:
-                self._renderer = mujoco.Renderer(model, size, size)
-            except mujoco.FatalError as e:
-                raise RuntimeError(
-                    f"cannot create an offscreen MuJoCo renderer with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
-                    f"({e}); set MUJOCO_GL=egl or MUJOCO_GL=osmesa before mujoco is first imported"
-                ) from e
-            flags = self._renderer.scene.flags
-            flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-            flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            self._renderer = fast_renderer(self._env.model, size)
 
     @staticmethod
     def _make_env(task: str) -> Any:
@@ -258,7 +183,7 @@ class MetaWorldEnv:
     def set_rendering(self, enabled: bool) -> None:
         """Turns rendering on or off, e.g. for a fast state-only dry run; physics is unaffected."""
         if enabled and self._renderer is None:
-            raise ValueError(f"{self.task}: this env was built with render=False; it cannot render")
+            raise SimError(f"{self.task}: this env was built with render=False; it cannot render")
         self._render_enabled = bool(enabled)
 
     @property
@@ -269,8 +194,9 @@ class MetaWorldEnv:
     def reset(self, seed: int) -> dict:
         """Resets to the task's own randomisation drawn from ``seed``; returns the observation dict."""
         if not isinstance(seed, int | np.integer) or seed < 0:
-            raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+            raise SimError(f"seed must be a non-negative int, got {seed!r}")
         self._seed, self._steps = int(seed), 0
+        self._expert.reset()
         self._env.seed(int(seed))
         state, _ = self._env.reset()
         if self._renderer is not None and not self._upside_down:
@@ -281,7 +207,7 @@ class MetaWorldEnv:
         """Applies a 4-d action; returns (obs, reward, success, info) with Meta-World's own success flag."""
         a = np.asarray(action, dtype=np.float32).reshape(-1)
         if a.shape != (4,) or not np.all(np.isfinite(a)):
-            raise ValueError(f"action must be 4 finite numbers (dx, dy, dz, gripper), got {action!r}")
+            raise SimError(f"action must be 4 finite numbers (dx, dy, dz, gripper), got {action!r}")
         if self._steps >= self.max_steps:
             raise RuntimeError(f"{self.task}: episode is over after {self.max_steps} steps; call reset()")
         state, reward, _, truncated, info = self._env.step(np.clip(a, -1.0, 1.0))
@@ -291,10 +217,7 @@ class MetaWorldEnv:
 
     def expert_action(self, obs: dict) -> np.ndarray:
         """Meta-World's scripted policy for this task, clipped to the action space, as float32."""
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # "Constant(s) may be too high" on every call
-            action = self._policy.get_action(np.asarray(obs["state"], dtype=np.float64))
-        return np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+        return self._expert.act(obs)
 
     def close(self) -> None:
         """Frees the renderer and the simulator."""
@@ -338,18 +261,25 @@ class MetaWorldEnv:
                 depths[cam] = np.ascontiguousarray(d[::-1, ::-1] if flip else d)
                 if self.pointcloud:
                     cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, cam)
-                    focal = _intrinsics(model, cid, self.size)
+                    focal = focal_length(model, cid, self.size)
                     clouds.append(backproject(d, focal, data.cam_xpos[cid], data.cam_xmat[cid].reshape(3, 3)))
         if self.depth:
             obs["depth"] = depths
         if self.pointcloud:
             rng = np.random.default_rng([self._seed, self._steps])
-            obs["pointcloud"] = crop_and_sample(np.concatenate(clouds), self.pointcloud_points, rng)
+            obs["pointcloud"] = crop_and_sample(
+                np.concatenate(clouds), WORKSPACE_LOW, WORKSPACE_HIGH, self.pointcloud_points, rng
+            )
         return obs
 
 
-def instructions(task: str) -> tuple[str, ...]:
-    """Five natural-language paraphrases of ``task`` (see :mod:`raea.sim.instructions`)."""
-    from raea.sim.instructions import instructions as _instructions
-
-    return _instructions(task)
+def _check_cameras(cameras: Sequence[str]) -> list[str]:
+    items = [str(c) for c in cameras]
+    for cam in items:
+        if cam not in CAMERAS:
+            raise SimError(
+                f"unknown Meta-World camera {cam!r}.{suggest(cam, CAMERAS)} Known: {', '.join(CAMERAS)}"
+            )
+    if not items or len(set(items)) != len(items):
+        raise SimError(f"cameras must name at least one camera, each once; got {items}")
+    return items

@@ -1,0 +1,182 @@
+"""Training batches from cached demo features, with retrieval per sample (paper §3.2-§3.3).
+
+Samples are every ``(episode, t)`` of the demos; each sample's retrieved fragments come from the bank
+(own episode excluded, query dropout), and the batch is built by the policy's own transform
+(:func:`raea.policy.batch.collate`), the one inference uses. Batches are a pure function of
+``(seed, step)``, as the trainer's :class:`~raea.train.trainer.BatchSource` requires.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from raea.errors import UserError
+from raea.policy.batch import (
+    ACTION,
+    ACTION_MASK,
+    ACTION_STEP_MASK,
+    Sample,
+    check_query_mode,
+    collate,
+    gather_retrieved,
+    query_inputs,
+    video_indices,
+)
+from raea.policy.configuration_raea import RAEAConfig
+from raea.policy.normalize import Normalizer
+from raea.train.features import EpisodeFeatures
+
+
+class DemoBatchSource:
+    """Training batches from cached demo features, with per-epoch retrieval (a pure function of step).
+
+    Samples are every ``(episode, t)``; the target is the chunk ``a_t..a_{t+H-1}`` (steps past the episode
+    end masked). Retrieval query (paper §3.2, ``query="both"``): instruction + observation at an episode's
+    first frame, observation only afterwards; ``"text"`` / ``"image"``: the instruction / the observation
+    at every step (:func:`query_inputs`); query dropout in training; the sample's own episode is excluded.
+    The retrieval of all samples is recomputed once per epoch (one batched call per episode). With
+    ``fragment_dropout`` p > 0, each retrieved fragment of a training batch is emptied with probability p
+    (whole-fragment dropout; not in the paper), so the generator also learns from fewer fragments.
+
+    Raises:
+        ValueError: ``config.k > 0`` without a retriever, ``query`` not in :data:`QUERY_MODES`, or
+            ``fragment_dropout`` outside [0, 1].
+    """
+
+    def __init__(
+        self,
+        features: list[EpisodeFeatures],
+        config: RAEAConfig,
+        normalizer: Normalizer,
+        retriever: Any | None = None,
+        seed: int = 0,
+        query: str = "both",
+        training: bool = True,
+        fragment_dropout: float = 0.0,
+    ) -> None:
+        if config.retrieval and retriever is None:
+            raise UserError(f"config.k={config.k} needs a retriever (a bank); pass k=0 for plain BC")
+        check_query_mode(query)
+        if not 0.0 <= fragment_dropout <= 1.0:
+            raise UserError(f"fragment_dropout must be in [0, 1], got {fragment_dropout!r}")
+        self.features, self.config, self.normalizer = features, config, normalizer
+        self.retriever, self.seed, self.query, self.training = retriever, seed, query, training
+        self.fragment_dropout = fragment_dropout
+        self.index = np.asarray([(e, t) for e, f in enumerate(features) for t in range(f.length)], np.int64)
+        self._epoch: tuple[int, np.ndarray, np.ndarray] | None = None  # (epoch, paraphrase, ids)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _epoch_state(self, epoch: int) -> tuple[np.ndarray, np.ndarray]:
+        if self._epoch is not None and self._epoch[0] == epoch:
+            return self._epoch[1], self._epoch[2]
+        rng = np.random.default_rng([self.seed, 7, epoch])
+        para = np.asarray([rng.integers(len(self.features[e].instr)) for e, _ in self.index], np.int64)
+        ids = np.full((len(self.index), max(self.config.k, 1)), -1, np.int64)
+        if self.config.retrieval:
+            from raea.bank import Filter
+
+            assert self.retriever is not None
+            for e, f in enumerate(self.features):
+                rows = np.flatnonzero(self.index[:, 0] == e)
+                t = self.index[rows, 1]
+                obs = f.pooled[t].mean(axis=1)  # (n, 1280)
+                _, ids[rows] = self.retriever.retrieve(
+                    query_inputs(self.query, f.instr[para[rows]], obs, t == 0),
+                    exclude=Filter(episodes=frozenset({f.episode_id})),
+                    training=self.training,
+                    rng=rng,
+                )
+        self._epoch = (epoch, para, ids)
+        return para, ids
+
+    def batch(self, step: int, batch_size: int) -> dict[str, Tensor]:
+        """The batch of ``step``: samples drawn with a ``(seed, step)`` generator."""
+        per_epoch = max(1, len(self.index) // batch_size)
+        para, ids = self._epoch_state(step // per_epoch)
+        rng = np.random.default_rng([self.seed, step])
+        pick = rng.integers(0, len(self.index), batch_size)
+        ret = ids[pick]
+        if self.training and self.fragment_dropout > 0:
+            ret = np.where(rng.random(ret.shape) < self.fragment_dropout, -1, ret)  # -1 = empty slot
+        return self._gather(pick, para[pick], ret)
+
+    def batches_in_order(self, batch_size: int) -> Iterator[dict[str, Tensor]]:
+        """Every sample once, in order, with epoch 0's paraphrases and retrieval (validation)."""
+        para, ids = self._epoch_state(0)
+        for lo in range(0, len(self.index), batch_size):
+            pick = np.arange(lo, min(lo + batch_size, len(self.index)))
+            yield self._gather(pick, para[pick], ids[pick])
+
+    def _gather(self, pick: np.ndarray, para: np.ndarray, ret_ids: np.ndarray) -> dict[str, Tensor]:
+        """The samples ``pick`` with their paraphrase indices and retrieved ids ``(len(pick), k)``."""
+        c, H = self.config, self.config.chunk
+        samples = []
+        for s, p in zip(pick, para, strict=True):
+            e, t = self.index[s]
+            f = self.features[e]
+            if c.use_pointcloud and f.pointcloud is None:
+                raise UserError(f"episode {f.episode_id} has no point-cloud features (use_pointcloud)")
+            span = np.clip(np.arange(t, t + H), 0, f.length - 1)
+            samples.append(
+                Sample(
+                    embodiment=f.embodiment,
+                    tokens=f.tokens[t],
+                    instr=f.instr[p],
+                    proprio=f.proprio[t],
+                    proprio_mask=f.proprio_mask,
+                    pointcloud=f.pointcloud[t] if c.use_pointcloud and f.pointcloud is not None else None,
+                    video=f.pooled[video_indices(int(t), c.video_frames, c.video_stride)]
+                    if c.video_frames
+                    else None,
+                    actions=f.actions[span],
+                    action_mask=f.action_mask,
+                    step_mask=np.arange(t, t + H) < f.length,
+                )
+            )
+        retrieved = None
+        if c.retrieval:
+            assert self.retriever is not None
+            first = self.features[self.index[pick[0], 0]].embodiment
+            retrieved = gather_retrieved(self.retriever.bank, ret_ids, self.normalizer.retrieved(), first)
+        return collate(samples, c, self.normalizer, retrieved)
+
+
+@torch.no_grad()
+def validation_mse(generator: Any, source: DemoBatchSource, batch_size: int = 64) -> dict[str, float]:
+    """Masked MSE of the action chunk over every sample of ``source`` (one pass, in order).
+
+    ``source`` should be built with ``training=False`` (no query dropout) on held-out demonstrations; the
+    generator is put in eval mode for the pass and restored after.
+
+    Returns:
+        ``val_mse``: in normalised units (those of the training loss); ``val_mse_raw``: in raw action
+        units (the error times each dim's std squared), which does not blow up a dimension that is
+        constant in the demos (std floored, e.g. a gripper command that is always -1), so it is the one
+        to compare methods by; ``val_samples``.
+    """
+    was_training = generator.training
+    generator.eval()
+    total, raw, count = 0.0, 0.0, 0.0
+    try:
+        for lo, batch in zip(
+            range(0, len(source), batch_size), source.batches_in_order(batch_size), strict=True
+        ):
+            pred = generator.predict(batch)
+            mask = batch[ACTION_MASK][:, None, :] & batch[ACTION_STEP_MASK][:, :, None]
+            sq = (pred - batch[ACTION]) ** 2 * mask
+            embs = [source.features[e].embodiment for e in source.index[lo : lo + len(pred), 0]]
+            var = torch.from_numpy(np.stack([source.normalizer.get("action", e).std for e in embs]) ** 2)
+            total += float(sq.sum())
+            raw += float((sq * var[:, None, :]).sum())
+            count += float(mask.sum())
+    finally:
+        generator.train(was_training)
+    n = max(count, 1.0)
+    return {"val_mse": total / n, "val_mse_raw": raw / n, "val_samples": float(len(source))}

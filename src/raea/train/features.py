@@ -1,0 +1,267 @@
+"""Frozen-encoder features of demonstrations, computed once and cached on disk (paper §3.3: the generator
+re-uses the retriever's features, >95% of the compute; training touches only the generator).
+
+:func:`demo_features` encodes every episode of a dataset (image tokens and pooled vectors per camera,
+instruction vectors per paraphrase, padded actions and proprio) into ``cache_root/<key>/``, one episode
+per atomic write, so an interrupted run resumes; the instruction modality (paper Table 2: text, audio,
+text+audio) and the observation modalities (point cloud) are added on top. :func:`demo_normalizer` gives
+the run's normalisation statistics.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from raea.atomic import save_npz_atomic
+from raea.errors import UserError
+from raea.policy.normalize import Normalizer, compute_normalizer
+
+
+@dataclass
+class EpisodeFeatures:
+    """Frozen-encoder features and padded targets of one demonstration.
+
+    Attributes:
+        episode_id, task, embodiment: identity of the episode.
+        tokens: ``(T, V, N, 1280)`` float16 image token maps (memory-mapped from the cache).
+        pooled: ``(T, V, 1280)`` float32 pooled image vectors.
+        instr: ``(P, 384)`` float32 text vectors, one per paraphrase.
+        actions, proprio: ``(T, 9)`` float32 padded raw values; action_mask, proprio_mask: ``(9,)`` bool.
+        pointcloud: ``(T, P, 1280)`` float32 point-cloud depth-view vectors, or ``None`` (only attached by
+            :func:`with_observation_modality` for ``use_pointcloud`` runs).
+    """
+
+    episode_id: str
+    task: str
+    embodiment: str
+    tokens: np.ndarray
+    pooled: np.ndarray
+    instr: np.ndarray
+    actions: np.ndarray
+    action_mask: np.ndarray
+    proprio: np.ndarray
+    proprio_mask: np.ndarray
+    pointcloud: np.ndarray | None = None
+
+    @property
+    def length(self) -> int:
+        return int(self.actions.shape[0])
+
+
+def dataset_fingerprint(dataset: Any) -> str:
+    """sha256[:16] of the dataset's info.json and every episode's cheap metadata."""
+    h = hashlib.sha256()
+    info = Path(dataset.root) / "meta" / "info.json"
+    if info.is_file():
+        h.update(info.read_bytes())
+    for i in range(len(dataset)):
+        meta = dataset.episode_meta(i)
+        meta = {k: v for k, v in meta.items() if k != "embodiment"}
+        h.update(json.dumps(meta, sort_keys=True, default=str).encode())
+    return h.hexdigest()[:16]
+
+
+def _encode_episode(dataset: Any, i: int, encoder: Any, cameras: list[str]) -> dict[str, np.ndarray]:
+    ep = dataset.load_episode(i, cameras=cameras)
+    image, text = encoder.encoders["image"], encoder.encoders["text"]
+    pooled, tokens = [], []
+    for cam in cameras:
+        p, t = image.encode_tokens(ep.images[cam])  # (T, 1280), (T, N, 1280)
+        pooled.append(p)
+        tokens.append(t)
+    actions, amask = ep.embodiment.pad_action(ep.actions)
+    proprio, pmask = ep.embodiment.pad_proprio(ep.proprio)
+    return {
+        "tokens": np.stack(tokens, axis=1).astype(np.float16),  # (T, V, N, 1280)
+        "pooled": np.stack(pooled, axis=1).astype(np.float32),  # (T, V, 1280)
+        "instr": np.asarray(text.encode(list(ep.instructions)), np.float32),  # (P, 384)
+        "actions": actions,
+        "action_mask": amask,
+        "proprio": proprio,
+        "proprio_mask": pmask,
+        "meta": np.asarray(json.dumps([ep.episode_id, ep.task, ep.embodiment.name])),
+    }
+
+
+def cache_features(
+    dataset: Any, encoder: Any, cameras: list[str], cache_root: Path, *, progress: bool = True
+) -> list[EpisodeFeatures]:
+    """Encodes every episode of ``dataset`` once; cached under ``cache_root/<fingerprint>-<encoder>``.
+
+    Each episode is written atomically (token map first, then the ``.npz`` that marks it complete), so an
+    interrupted run resumes where it stopped.
+    """
+    from raea.encoders import identity_digest
+
+    key = f"{dataset_fingerprint(dataset)}-{identity_digest(encoder.identity())}-{'+'.join(cameras)}"
+    folder = Path(cache_root) / key
+    folder.mkdir(parents=True, exist_ok=True)
+    out = []
+    for i in tqdm(range(len(dataset)), desc="features", disable=not progress):
+        npz, tok = folder / f"ep-{i:05d}.npz", folder / f"ep-{i:05d}.tokens.npy"
+        if not npz.is_file():
+            arrays = _encode_episode(dataset, i, encoder, cameras)
+            tmp = folder / f".ep-{i:05d}.tokens.tmp.npy"
+            np.save(tmp, arrays.pop("tokens"))
+            os.replace(tmp, tok)
+            save_npz_atomic(npz, **arrays)
+        with np.load(npz) as z:
+            arrays = {name: z[name] for name in z.files}
+        episode_id, task, embodiment = json.loads(str(arrays.pop("meta")))
+        out.append(EpisodeFeatures(episode_id, task, embodiment, np.load(tok, mmap_mode="r"), **arrays))
+    return out
+
+
+def with_instruction_modality(
+    features: list[EpisodeFeatures], dataset: Any, mode: str, text_encoder: Any
+) -> list[EpisodeFeatures]:
+    """``features`` with each paraphrase's vector in instruction modality ``mode`` (paper Table 2).
+
+    ``mode`` is one of :data:`raea.encoders.spoken.INSTRUCTION_MODES`; ``"text"`` returns ``features``
+    unchanged. ``features[i]`` must come from ``dataset`` episode ``i`` (as :func:`cache_features` returns
+    them); the paraphrase strings are read from its metadata.
+    """
+    if mode == "text":
+        return features
+    from dataclasses import replace
+
+    from raea.encoders.spoken import InstructionEncoder
+
+    enc = InstructionEncoder(mode, text_encoder)
+    out = []
+    for i, f in enumerate(features):
+        texts = list(dataset.episode_meta(i)["instructions"])
+        if len(texts) != len(f.instr):
+            raise UserError(
+                f"episode {f.episode_id}: {len(texts)} instructions but {len(f.instr)} cached vectors"
+            )
+        out.append(replace(f, instr=enc.encode(texts)))
+    return out
+
+
+def with_observation_modality(
+    features: list[EpisodeFeatures],
+    dataset: Any,
+    observation: tuple[str, ...],
+    image_encoder: Any,
+    cache_root: Path,
+    *,
+    pointcloud_bounds: Any = None,
+    progress: bool = True,
+) -> list[EpisodeFeatures]:
+    """``features`` with what observation ``observation`` needs beyond the cameras (paper Table 2).
+
+    ``"pointcloud"``: each step's cloud (the dataset's ``observation.pointcloud``) through
+    :class:`raea.encoders.PointCloudEncoder` into one vector per depth view, cached per episode under
+    ``cache_root/<fingerprint>-<encoder>`` like :func:`cache_features`. ``"video"`` needs nothing more
+    (it reads the cached pooled vectors of past frames). ``features[i]`` must come from episode ``i``.
+
+    Raises:
+        UserError: ``"pointcloud"`` is asked for but the dataset holds no point clouds.
+    """
+    if "pointcloud" not in observation:
+        return features
+    from dataclasses import replace
+
+    from raea.datasets.format import POINTCLOUD
+    from raea.encoders import identity_digest
+    from raea.encoders.pointcloud import PointCloudConfig, PointCloudEncoder
+
+    if POINTCLOUD not in getattr(dataset, "features", {}):
+        raise UserError(
+            f"--observation {'+'.join(observation)} needs point clouds, but the dataset {str(dataset.root)!r} has "
+            "none; collect the demos with `raea collect metaworld ... --pointcloud`"
+        )
+    if pointcloud_bounds is None:
+        raise UserError("point-cloud features need the workspace box (pointcloud_bounds) the encoder renders")
+    encoder = PointCloudEncoder(image_encoder, PointCloudConfig(pointcloud_bounds))
+    digest = identity_digest({"pointcloud": encoder.identity})
+    folder = Path(cache_root) / f"{dataset_fingerprint(dataset)}-{digest}-pointcloud"
+    folder.mkdir(parents=True, exist_ok=True)
+    out = []
+    for i, f in enumerate(tqdm(features, desc="point clouds", disable=not progress)):
+        path = folder / f"ep-{i:05d}.npy"
+        if not path.is_file():
+            ep = dataset.load_episode(i, images=False)
+            assert ep.pointcloud is not None
+            vecs = np.concatenate(
+                [encoder.encode_views(list(ep.pointcloud[lo : lo + 32])) for lo in range(0, ep.length, 32)]
+            )
+            tmp = folder / f".ep-{i:05d}.tmp.npy"
+            np.save(tmp, vecs.astype(np.float32))
+            os.replace(tmp, path)
+        vecs = np.load(path)
+        if len(vecs) != f.length:
+            raise UserError(f"episode {f.episode_id}: {len(vecs)} cached point clouds for {f.length} steps")
+        out.append(replace(f, pointcloud=vecs))
+    return out
+
+
+def demo_features(
+    dataset: Any,
+    encoder: Any,
+    cameras: list[str],
+    cache_root: Path,
+    *,
+    instruction: str = "text",
+    observation: tuple[str, ...] = ("image",),
+    pointcloud_bounds: Any = None,
+    progress: bool = True,
+) -> list[EpisodeFeatures]:
+    """Every frozen-encoder feature a run needs of ``dataset``: :func:`cache_features`, then the
+    instruction modality (:func:`with_instruction_modality`) and the observation modalities
+    (:func:`with_observation_modality`, with ``pointcloud_bounds`` for a point cloud)."""
+    features = cache_features(dataset, encoder, cameras, cache_root, progress=progress)
+    features = with_instruction_modality(features, dataset, instruction, encoder.encoders["text"])
+    return with_observation_modality(
+        features,
+        dataset,
+        observation,
+        encoder.encoders["image"],
+        cache_root,
+        pointcloud_bounds=pointcloud_bounds,
+        progress=progress,
+    )
+
+
+def _bank_groups(bank: Any) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
+    pay = bank.payload(np.arange(len(bank)))
+    groups = {}
+    for emb in sorted(set(pay["embodiment"].tolist())):
+        rows = pay["embodiment"] == emb
+        steps = pay["step_mask"][rows]  # (n, L)
+        groups[emb] = {
+            "action": (pay["actions"][rows][steps], pay["action_mask"][rows][0]),
+            "proprio": (pay["proprio"][rows][steps], pay["proprio_mask"][rows][0]),
+        }
+    return groups
+
+
+def demo_normalizer(features: list[EpisodeFeatures], bank: Any | None = None) -> Normalizer:
+    """Per-embodiment stats of the demos; with a bank, the bank's own stats for retrieved fragments.
+
+    The demos' stats normalise the policy's targets and its own proprioception (embodiments only the bank
+    holds take the bank's stats); retrieved fragments are normalised with the bank's stats
+    (:meth:`Normalizer.retrieved`), so a dimension that is constant in a few demos cannot blow up the
+    retrieved actions of other tasks.
+    """
+    groups: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
+    for emb in sorted({f.embodiment for f in features}):
+        eps = [f for f in features if f.embodiment == emb]
+        groups[emb] = {
+            "action": (np.concatenate([f.actions for f in eps]), eps[0].action_mask),
+            "proprio": (np.concatenate([f.proprio for f in eps]), eps[0].proprio_mask),
+        }
+    if bank is None or not len(bank):
+        return compute_normalizer(groups)
+    in_bank = _bank_groups(bank)
+    main = compute_normalizer({**in_bank, **groups})
+    return Normalizer(main.stats, compute_normalizer({**groups, **in_bank}).stats)
