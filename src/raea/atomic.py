@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from raea.errors import UserError
+
 TEMP_SUFFIX = ".tmp"
 """Suffix of :func:`temp_path`'s names; :func:`remove_temp_files` looks for it."""
 
@@ -151,3 +153,54 @@ def save_npz_atomic(path: str | Path, **arrays: Any) -> None:
     """Saves ``arrays`` as an uncompressed ``.npz`` at ``path`` atomically."""
     with atomic_path(path, suffix=".npz") as tmp:
         np.savez(tmp, **arrays)
+
+
+def acquire_lock(folder: str | Path, name: str, what: str, error: type[Exception] = UserError) -> int:
+    """Takes an exclusive ``flock`` on ``folder/name`` (creating both); returns the lock file's descriptor.
+
+    A writer holds it for as long as it writes (a dataset, a bank, a run folder), so two processes never
+    write one folder at once; :func:`release_lock` gives it back (a killed process's lock is released by
+    the kernel).
+
+    Args:
+        folder: the folder a writer owns while it runs.
+        name: the lock file's name inside it.
+        what: how the message names the other writer ("another bank build").
+        error: the exception raised when the lock is held.
+
+    Raises:
+        error: the lock is held elsewhere; the message names the folder.
+    """
+    import fcntl
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    fd = os.open(folder / name, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError as e:
+        os.close(fd)
+        raise error(
+            f"{folder}: {what} is writing here (lock {folder / name} is held); wait for it to end"
+        ) from e
+    return fd
+
+
+def release_lock(fd: int) -> None:
+    """Gives back a lock taken by :func:`acquire_lock`."""
+    import fcntl
+
+    fcntl.flock(fd, fcntl.LOCK_UN)
+    os.close(fd)
+
+
+@contextmanager
+def folder_lock(
+    folder: str | Path, name: str, what: str, error: type[Exception] = UserError
+) -> Iterator[None]:
+    """Holds :func:`acquire_lock`'s lock for the block."""
+    fd = acquire_lock(folder, name, what, error)
+    try:
+        yield
+    finally:
+        release_lock(fd)

@@ -46,10 +46,12 @@ def _data(argv: list[str], prog: str) -> int:
 
 def _bank(argv: list[str], prog: str) -> int:
     from raea.bank.commands import (
+        AddCmd,
         BuildCmd,
         InfoCmd,
         QueryCmd,
         VerifyCmd,
+        run_add,
         run_build,
         run_info,
         run_query,
@@ -58,14 +60,13 @@ def _bank(argv: list[str], prog: str) -> int:
 
     handlers: dict[type, Callable[[Any], int]] = {
         BuildCmd: run_build,
+        AddCmd: run_add,
         InfoCmd: run_info,
         VerifyCmd: run_verify,
         QueryCmd: run_query,
     }
-    cmd = _parse_group(
-        {"build": BuildCmd, "info": InfoCmd, "verify": VerifyCmd, "query": QueryCmd}, argv, prog
-    )
-    return handlers[type(cmd)](cmd)
+    commands = {"build": BuildCmd, "add": AddCmd, "info": InfoCmd, "verify": VerifyCmd, "query": QueryCmd}
+    return handlers[type(cmd := _parse_group(commands, argv, prog))](cmd)
 
 
 def _train(argv: list[str], prog: str) -> int:

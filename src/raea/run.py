@@ -342,6 +342,40 @@ def read_safetensors(path: Path) -> dict[str, Any]:
         raise RunError(f"{path}: unreadable weights (truncated or corrupt?): {e}") from e
 
 
+REQUIRED: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "raea": ((MODEL_NAME, STATS_NAME), ("generator", "embodiment")),
+    "mlp": ((MODEL_NAME,), ("mlp", "encoder_identity")),
+    "vinn": (("vinn.npz",), ("vinn", "encoder_identity")),
+    "expert": ((), ()),
+    "random": ((), ()),
+}
+"""Policy kind -> (files its run folder must hold, config fields it must have)."""
+
+
+def check_run(cfg: RunConfig) -> None:
+    """Cheap checks that a run folder is complete, before any work uses it: its kind's files and config
+    fields are there, and its safetensors weights have a readable header.
+
+    Raises:
+        RunError: naming the missing file or field, or the unreadable weights file.
+    """
+    folder = cfg.run_dir or Path(".")
+    files, fields = REQUIRED[cfg.policy_type]
+    for name in files:
+        if not (folder / name).is_file():
+            raise RunError(f"{cfg.policy_type} run {str(folder)!r} has no {name}: it is incomplete")
+    for key in fields:
+        cfg.require(key)
+    if MODEL_NAME in files:
+        from safetensors import SafetensorError, safe_open
+
+        try:
+            with safe_open(str(folder / MODEL_NAME), framework="pt") as f:
+                f.keys()
+        except (SafetensorError, OSError, ValueError) as e:
+            raise RunError(f"{folder / MODEL_NAME}: unreadable weights (truncated or corrupt?): {e}") from e
+
+
 # ------------------------------------------------------------------------------------------ policy kinds
 def _load_raea(cfg: RunConfig, **kwargs: Any) -> Policy:
     from raea.policy.policy import RAEAPolicy
@@ -394,4 +428,5 @@ def load_policy(run_dir: str | Path, **kwargs: Any) -> Policy:
         RunError: the folder, its config or its weights are missing, corrupt or do not fit.
     """
     cfg = read_run_config(run_dir)
+    check_run(cfg)
     return POLICY_KINDS[cfg.policy_type](cfg, **kwargs)

@@ -147,8 +147,8 @@ class Episode:
     Attributes:
         source: dataset name, e.g. ``"metaworld"`` or a LeRobot repo id.
         embodiment: what the action/proprio dims mean.
-        episode_id: unique within ``source`` (e.g. ``"drawer-open-v3/000007"``).
-        task: task name, e.g. ``"drawer-open-v3"``.
+        episode_id: unique within ``source`` (e.g. ``"<task>/000007"``).
+        task: task name, as its suite names it.
         instructions: natural-language paraphrases of the task (at least one).
         images: camera name -> ``(T, H, W, 3)`` uint8 RGB.
         proprio: ``(T, proprio_dim)`` float32.

@@ -117,6 +117,10 @@ class ListSource:
         e = self.episodes[i]
         return {"source": e.source, "episode_id": e.episode_id, "task": e.task, "length": e.length}
 
+    def episode_key(self, i: int) -> str:
+        e = self.episodes[i]
+        return f"{e.source}:{e.episode_id}"
+
     def load_episode(self, i: int, cameras: Sequence[str] | None = None, images: bool = True) -> Episode:
         self.loads += 1
         return self.episodes[i]

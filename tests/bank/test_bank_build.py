@@ -68,7 +68,9 @@ def test_kill_and_resume_loses_nothing(tmp_path):
         build_bank(tmp_path / "b", [("toy", src)], fake_encoder(fail_after=9), CFG, progress=False)
     half = json.loads((tmp_path / "b" / "manifest.json").read_text())
     assert 0 < half["counts"]["fragments"] < ref["counts"]["fragments"]
-    assert MemoryBank.open(tmp_path / "b") is not None  # the committed part is a usable bank
+    with pytest.raises(BankError, match="not complete"):  # consumers refuse a bank whose build was cut off
+        MemoryBank.open(tmp_path / "b")
+    assert any("not complete" in p for p in verify_bank(tmp_path / "b", progress=False))
     committed = half["counts"]["episodes"]
     src.loads = 0
     done = build_bank(tmp_path / "b", [("toy", src)], fake_encoder(), CFG, progress=False)
@@ -116,7 +118,7 @@ def test_append_source_and_filters(tmp_path):
     assert set(bank.payload(ids[ids >= 0])["source"]) == {"other"}
     _, ids = bank.search(q, 50, exclude=Filter(embodiments={"toy-arm"}))
     assert set(bank.payload(ids[ids >= 0])["embodiment"]) == {"toy-arm-2"}
-    with pytest.raises(ValueError, match="did you mean 'hammer-v3'"):
+    with pytest.raises(BankError, match="Did you mean 'hammer-v3'"):
         bank.search(q, 5, include=Filter(tasks={"hamer-v3"}))
 
 

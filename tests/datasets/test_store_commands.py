@@ -59,5 +59,5 @@ def test_errors_are_messages_not_tracebacks(tmp_path: Path, capsys: pytest.Captu
     err = capsys.readouterr().err
     assert "missing" in err and "does not exist" in err and "Traceback" not in err
     (tmp_path / "empty").mkdir()
-    assert main(["data", "verify", str(tmp_path / "empty"), "--no-progress"]) == 1
-    assert "meta/info.json: file not found" in capsys.readouterr().out
+    assert main(["data", "verify", str(tmp_path / "empty"), "--no-progress"]) == 2
+    assert "holds no dataset" in capsys.readouterr().err

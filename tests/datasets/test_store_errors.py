@@ -44,7 +44,9 @@ def test_unknown_codebase_version(ds_root: Path) -> None:
 def test_truncated_parquet(ds_root: Path) -> None:
     path = ds_root / "data/chunk-000/file-001.parquet"
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
-    ds = LeRobotDataset(ds_root)
+    with pytest.raises(DatasetError, match=r"episode 1: .*file-001.parquet: \d+ bytes, \d+ were written"):
+        LeRobotDataset(ds_root)  # the stored checksums catch it on opening
+    ds = LeRobotDataset(ds_root, check="none")
     assert np.array_equal(ds[0].actions, make_episode(0, extras=False).actions)  # others still read
     with pytest.raises(
         DatasetError, match=r"file-001.parquet: unreadable parquet file \(\d+ bytes; truncated or corrupt"
@@ -64,17 +66,21 @@ def test_corrupt_mp4(ds_root: Path) -> None:
     raw = bytearray(path.read_bytes())
     raw[: len(raw)] = bytes(len(raw))  # all zeros: no container left
     path.write_bytes(bytes(raw))
+    with pytest.raises(DatasetError, match=r"file-000.mp4: checksum mismatch"):
+        LeRobotDataset(ds_root)  # the stored checksums catch it on opening; the decoder would too:
     with pytest.raises(
         DatasetError, match=r"observation.images.corner/chunk-000/file-000.mp4: cannot decode video"
     ):
-        LeRobotDataset(ds_root).load_episode(0)
+        LeRobotDataset(ds_root, check="none").load_episode(0)
 
 
 def test_truncated_mp4_misses_frames(ds_root: Path) -> None:
     path = ds_root / "videos/observation.images.topview/chunk-000/file-001.mp4"
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 3])
+    with pytest.raises(DatasetError, match=r"file-001.mp4: \d+ bytes"):
+        LeRobotDataset(ds_root)
     with pytest.raises(DatasetError, match=r"file-001.mp4: (cannot decode video|no frame|no frames)"):
-        LeRobotDataset(ds_root).load_episode(1)
+        LeRobotDataset(ds_root, check="none").load_episode(1)
 
 
 def test_unknown_camera_suggests_a_close_name(ds_root: Path) -> None:

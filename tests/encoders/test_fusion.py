@@ -105,7 +105,7 @@ def test_embed_equals_encode_project_fuse_and_refuses_unknown_modalities() -> No
     )
     np.testing.assert_array_equal(e, manual)
     np.testing.assert_allclose(np.linalg.norm(e, axis=1), 1.0, atol=1e-5)
-    with pytest.raises(EncoderError, match="did you mean 'image'"):
+    with pytest.raises(EncoderError, match="Did you mean 'image'"):
         mm.embed({"imgae": [0]})
     with pytest.raises(EncoderError, match="says its modality"):
         MultiModalEncoder({"image": fakes()["text"]})
@@ -127,7 +127,7 @@ def test_identity_changes_iff_encoder_dim_or_seed_changes() -> None:
 
 
 def test_load_encoders_validates_names_and_shares_models(tmp_path) -> None:
-    with pytest.raises(EncoderError, match="did you mean 'pointcloud'"):
+    with pytest.raises(EncoderError, match="Did you mean 'pointcloud'"):
         load_encoders(("text", "pointclod"), cache_dir=tmp_path)
     mm = load_encoders(("text", "audio", "image", "video"), dim=128, seed=2, cache_dir=tmp_path)
     assert mm.modalities == ["text", "audio", "image", "video"] and mm.dim == 128

@@ -96,7 +96,7 @@ def test_bad_inputs_and_configs_are_refused(image_encoder: ImageEncoder) -> None
         image_encoder.encode(np.zeros((1, 64, 64, 2), np.uint8))
     with pytest.raises(EncoderError, match="at least 32"):
         image_encoder.encode(np.zeros((1, 16, 16, 3), np.uint8))
-    with pytest.raises(EncoderError, match="did you mean 'onnx'"):
+    with pytest.raises(EncoderError, match="Did you mean 'onnx'"):
         ImageConfig(backend="onx")
     with pytest.raises(EncoderError, match="resize"):
         ImageConfig(resize=(8, 8))

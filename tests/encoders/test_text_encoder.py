@@ -45,5 +45,5 @@ def test_bad_inputs_are_refused(text_encoder: TextEncoder) -> None:
         text_encoder.encode(["ok", 3])  # type: ignore[list-item]
     with pytest.raises(EncoderError, match="empty"):
         text_encoder.encode([])
-    with pytest.raises(EncoderError, match="did you mean 'int8'"):
+    with pytest.raises(EncoderError, match="Did you mean 'int8'"):
         TextConfig(backend="int")

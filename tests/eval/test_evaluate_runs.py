@@ -5,11 +5,12 @@ from __future__ import annotations
 import pytest
 from eval_synth import make_bank, make_run, write_demos
 
-import raea.eval.rollout as rollout
+import raea.eval.pool as pool
 from raea.errors import UserError
 from raea.eval.cells import CellKey
 from raea.eval.leakage import LeakageError
-from raea.eval.rollout import POLICIES_PER_WORKER, RolloutJob, evaluate_policy, evaluate_runs
+from raea.eval.pool import POLICIES_PER_WORKER, RolloutJob
+from raea.eval.rollout import evaluate_policy, evaluate_runs
 from raea.run import load_policy
 
 TASK, OTHER = "drawer-open-v3", "button-press-topdown-v3"
@@ -34,12 +35,12 @@ def seeing_expert(tmp_path):
 def test_two_runs_in_one_pool_match_separate_evaluations(tmp_path, seeing_expert, random_run, monkeypatch):
     pools: list[int] = []
 
-    class CountingPool(rollout.ProcessPoolExecutor):
+    class CountingPool(pool.ProcessPoolExecutor):
         def __init__(self, *args, **kwargs):
             pools.append(1)
             super().__init__(*args, **kwargs)
 
-    monkeypatch.setattr(rollout, "ProcessPoolExecutor", CountingPool)
+    monkeypatch.setattr(pool, "ProcessPoolExecutor", CountingPool)
     runs = [(seeing_expert, [TASK, OTHER]), (random_run, [TASK])]
     together = evaluate_runs(runs, out=tmp_path / "together", workers=2, **KW)
     assert pools == [1]  # one pool for both runs
@@ -74,13 +75,13 @@ def test_worker_loads_policies_lazily_and_keeps_the_most_recent(
     other = make_run(tmp_path, "expert-b", {"policy_type": "expert", "image_size": 64, "seed": 1})
     loads: list[str] = []
 
-    def counting(run_dir):
+    def counting(run_dir, **kw):
         loads.append(str(run_dir))
         return load_policy(run_dir)
 
-    monkeypatch.setattr(rollout, "load_policy", counting)
+    monkeypatch.setattr(pool, "load_policy", counting)
     key = CellKey("metaworld", TASK, None, 0, "expert")
-    worker = rollout._Worker(max_steps=3)
+    worker = pool._Worker(max_steps=3)
     order = [expert_run, expert_run, random_run, other, expert_run]
     try:
         for run in order:

@@ -8,8 +8,8 @@ from collections.abc import Sequence
 import numpy as np
 import pytest
 
+from raea.eval.pool import RolloutOutcome, run_episode
 from raea.eval.reference import ExpertPolicy, RandomPolicy
-from raea.eval.rollout import RolloutOutcome, run_episode
 from raea.run import needs_observation
 from raea.sim.metaworld import EVAL_SEED_BASE, MetaWorldEnv
 

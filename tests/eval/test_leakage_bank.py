@@ -57,6 +57,9 @@ class _Source:
         e = self.episodes[i]
         return {"source": e.source, "episode_id": e.episode_id, "task": e.task, "length": e.length}
 
+    def episode_key(self, i):
+        return f"toy:{self.episodes[i].episode_id}"
+
     def load_episode(self, i, cameras=None, images=True):
         return self.episodes[i]
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from eval_synth import make_run
 
-import raea.eval.rollout as rollout
+import raea.eval.pool as pool
 from raea.cli import main
 from raea.errors import UserError
 from raea.eval.cells import CellKey, cell_path
@@ -60,7 +60,7 @@ def test_resume_skips_finished_cells_and_recomputes_changed_ones(tmp_path, exper
     assert (first.executed_rollouts, first.reused_cells) == (2, 0)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(
-            rollout, "load_policy", lambda run_dir: pytest.fail("a finished cell must not load the policy")
+            pool, "load_policy", lambda run_dir, **kw: pytest.fail("a finished cell must not load the policy")
         )
         again = evaluate_policy(expert_run, [TASK], rollouts=2, **kw)
     assert (again.executed_rollouts, again.reused_cells) == (0, 1)
@@ -93,7 +93,7 @@ def test_interrupted_evaluation_resumes_where_it_stopped(tmp_path, expert_run, m
         def select_action(self, obs):
             return self.inner.select_action(obs)
 
-    monkeypatch.setattr(rollout, "load_policy", lambda run_dir: Crashing())
+    monkeypatch.setattr(pool, "load_policy", lambda run_dir, **kw: Crashing())
     with pytest.raises(KeyboardInterrupt):
         evaluate_policy(
             expert_run, tasks, out=out, rollouts=2, seeds=[0], videos=0, workers=1, progress=False

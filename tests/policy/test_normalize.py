@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from raea.errors import UserError
 from raea.policy.normalize import Normalizer, compute_normalizer
 from raea.schema import MAX_DIM
 
@@ -42,7 +43,7 @@ def test_known_stats_and_round_trip(tmp_path) -> None:
 
 def test_missing_embodiment_is_an_error_with_suggestion() -> None:
     n = _normalizer()
-    with pytest.raises(KeyError, match="sawyr.*'sawyer'"):
+    with pytest.raises(UserError, match="sawyr.*'sawyer'"):
         n.normalize("action", np.zeros((2, MAX_DIM)), "sawyr")
-    with pytest.raises(KeyError, match="franka"):
+    with pytest.raises(UserError, match="franka"):
         n.normalize("proprio", np.zeros((2, MAX_DIM)), np.array(["sawyer", "franka"]))

@@ -89,8 +89,7 @@ def test_features_are_cached_once(world) -> None:
 def test_retrieval_excludes_own_episode_and_batches_fit_the_contract(world) -> None:
     root, enc, demos, _ = world
     # a bank that also holds the target demos: the sample's own episode must never come back
-    targets = [make_episode("drawer-open-v3", k) for k in range(3)]
-    bank = MemoryBank.open(build_toy_bank(root / "bank-leaky", enc, extra=targets))
+    bank = MemoryBank.open(build_toy_bank(root / "bank-leaky", enc, datasets=[demos]))
     ds = LeRobotDataset(demos)
     feats = cache_features(ds, enc, list(CAMS), root / "cache", progress=False)
     cfg = RAEAConfig(d_model=32, k=3, fragment_length=4, chunk=2, image_tokens=16)
@@ -145,7 +144,7 @@ def test_missing_stats_for_a_bank_embodiment_is_an_error(world) -> None:
     feats = cache_features(LeRobotDataset(demos), enc, list(CAMS), root / "cache", progress=False)
     only_demos = demo_normalizer(feats, None)
     ids = np.arange(len(bank))[None, :]
-    with pytest.raises(KeyError, match="toy-other"):
+    with pytest.raises(UserError, match="toy-other"):
         gather_retrieved(bank, ids, only_demos, EMB.name)
 
 

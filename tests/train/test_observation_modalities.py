@@ -241,7 +241,7 @@ def test_training_and_the_policy_see_the_same_tokens(world) -> None:
 
 def test_eval_harness_gives_the_policy_point_clouds(tmp_path) -> None:
     """A run whose config.json names pointcloud_points gets a Meta-World env that returns such clouds."""
-    from raea.eval.rollout import _Worker
+    from raea.eval.pool import _Worker
     from raea.run import read_run_config
     from raea.sim.base import get_suite
 

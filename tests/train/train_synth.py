@@ -106,23 +106,26 @@ class ListSource:
         e = self.episodes[i]
         return {"source": e.source, "episode_id": e.episode_id, "task": e.task, "length": e.length}
 
+    def episode_key(self, i: int) -> str:
+        e = self.episodes[i]
+        return f"{e.source}:{e.episode_id}"
+
     def load_episode(self, i: int, cameras: Sequence[str] | None = None, images: bool = True) -> Episode:
         return self.episodes[i]
 
 
-def build_toy_bank(root: Path, encoder: MultiModalEncoder, extra: Sequence[Episode] = (), L: int = 4) -> Path:
+def build_toy_bank(
+    root: Path, encoder: MultiModalEncoder, extra: Sequence[Episode] = (), L: int = 4, datasets: Sequence[Path] = ()
+) -> Path:
+    """A bank of toy episodes of two other tasks (and ``extra`` episodes, and the episodes of ``datasets``)."""
     from raea.bank import BuildConfig, build_bank
+    from raea.datasets import open_dataset
 
     eps = [
         make_episode(t, k, 12, emb) for t, emb in (("hammer-v3", EMB), ("reach-v3", OTHER)) for k in range(3)
     ]
-    build_bank(
-        root,
-        [("toy", ListSource(eps + list(extra)))],
-        encoder,
-        BuildConfig(fragment_length=L, stride=2),
-        progress=False,
-    )
+    sources = [("toy", ListSource(eps + list(extra)))] + [(str(d), open_dataset(d)) for d in datasets]
+    build_bank(root, sources, encoder, BuildConfig(fragment_length=L, stride=2), progress=False)
     return root
 
 

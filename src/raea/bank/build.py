@@ -5,60 +5,34 @@ text-encoded (``instr_vec``, 384-d) and its keyframe images are image-encoded pe
 (``obs_vec``, 1280-d). The memory vector is the paper's fusion of both: each projected to the common size,
 averaged and L2-normalised (:class:`raea.encoders.MultiModalEncoder`).
 
-Crash safety: fragments are committed in segments of whole episodes (Parquet file, then vector rows, then
-the manifest, which is the commit point); anything not in the manifest is discarded on restart and the build
-skips the episodes already committed, so a killed build resumes without losing or duplicating data.
+Crash safety (:mod:`raea.bank.writer`): a build commits segments of whole episodes and resumes after a
+kill without losing or duplicating data; an add commits all its episodes at once. Episodes are known by
+their content identity, so none is skipped for having another's name, and the build says how many it
+skipped as already in the bank.
 """
 
 from __future__ import annotations
 
-import fcntl
-import json
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
 from raea.bank import index as vindex
-from raea.bank.manifest import (
-    MANIFEST,
-    SEGMENTS_DIR,
-    VECTORS,
-    BankError,
-    new_manifest,
-    read_manifest,
-    sha256_file,
-    sha256_rows,
-    vectors_append,
-    vectors_create,
-    vectors_open,
-    vectors_set_rows,
-    vectors_shape,
-    write_manifest,
-)
-from raea.bank.segments import fragments_table, read_segment, write_segment
+from raea.bank.manifest import MANIFEST, BankError, read_manifest
+from raea.bank.writer import BankWriter, EpisodeInfo, modality_encoder
 from raea.datasets import EpisodeSource
-from raea.schema import EmbodimentSpec, Episode, Fragment, make_fragments
+from raea.schema import Episode, Fragment, make_fragments
 
 DEFAULT_FRAGMENT_LENGTH = 16
 DEFAULT_STRIDE = 8
-"""Chosen by ``benchmarks/bench_retrieval.py`` on 50 Meta-World tasks (2 bank + 1 held-out episode each, 2
-cameras at 128², unseen paraphrases; text+image queries, no diversity rule, k=4): stride 4 -> 1854
-fragments, precision@4 0.876, top-1 0.905; stride 8 -> 1000 fragments, 0.870 / 0.915; stride 16 -> 576,
-0.815 / 0.890. Stride 8 keeps stride 4's quality at half the bank size; stride 16 loses. The memory vector
-depends only on the keyframe and the instruction, so the length does not change retrieval; L = 2 * stride
-makes consecutive fragments overlap by half, so every step is in two fragments' action chunks."""
-
-
-class EpisodeInfo(NamedTuple):
-    """What a commit records about an episode (its frames are not kept)."""
-
-    source: str
-    episode_id: str
-    embodiment: EmbodimentSpec
+"""Stride 8 keeps stride 4's retrieval precision at half the bank size (BENCHMARKS.md, "Retrieval
+quality"). The memory vector depends only on the keyframe and the instruction, so the length does not
+change retrieval; L = 2 * stride makes consecutive fragments overlap by half, so every step is in two
+fragments' action chunks."""
 
 
 @dataclass(frozen=True)
@@ -90,19 +64,6 @@ class BuildConfig:
             raise BankError("BuildConfig.cameras must name at least one camera, or be None for all")
 
 
-def _json_normal(x: Any) -> Any:
-    return json.loads(json.dumps(x, sort_keys=True))
-
-
-def modality_encoder(encoder: Any, modality: str) -> Any:
-    """The per-modality encoder inside a :class:`MultiModalEncoder` (raises naming what it holds)."""
-    encoders = getattr(encoder, "encoders", None)
-    if not encoders or modality not in encoders:
-        have = sorted(encoders) if encoders else []
-        raise BankError(f"the bank needs a {modality!r} encoder; the MultiModalEncoder holds {have}")
-    return encoders[modality]
-
-
 def encode_fragments(
     fragments: Sequence[Fragment], encoder: Any, cameras: Sequence[str], batch_size: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -129,192 +90,6 @@ def encode_fragments(
     return instr, obs, np.asarray(memory, np.float32)
 
 
-class BankWriter:
-    """Appends fragments to a bank directory, crash-safely; one writer at a time (file lock).
-
-    Opening an existing bank checks that the encoder identity and fragment parameters match, discards
-    uncommitted leftovers of an interrupted build, and learns which episodes are already committed.
-    """
-
-    def __init__(self, root: str | Path, encoder: Any, config: BuildConfig, cameras: Sequence[str]) -> None:
-        self.root = Path(root)
-        self.encoder = encoder
-        self.config = config
-        self.root.mkdir(parents=True, exist_ok=True)
-        self._lock = open(self.root / ".lock", "w")  # noqa: SIM115 - held for the writer's lifetime
-        try:
-            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError as e:
-            raise BankError(
-                f"another build is writing to {self.root} (lock {self.root / '.lock'} is held)"
-            ) from e
-        identity = _json_normal(encoder.identity())
-        if (self.root / MANIFEST).exists():
-            self.manifest = read_manifest(self.root)
-            self._check_compatible(identity, cameras)
-        else:
-            self.manifest = new_manifest(
-                encoder=identity,
-                dim=int(encoder.dim),
-                instr_dim=int(modality_encoder(encoder, "text").dim),
-                obs_dim=int(modality_encoder(encoder, "image").dim),
-                fragment_length=config.fragment_length,
-                stride=config.stride,
-                cameras=list(cameras),
-                modalities=["text", "image"],
-            )
-            vectors_create(self.root / VECTORS, int(encoder.dim))
-            write_manifest(self.root, self.manifest)
-        self._discard_uncommitted()
-        self.committed = self._committed_episodes()
-
-    def _check_compatible(self, identity: dict, cameras: Sequence[str]) -> None:
-        m = self.manifest
-        if m["encoder"] != identity:
-            raise BankError(
-                f"bank {self.root} was built with encoder identity {m['encoder']}; refusing to append vectors "
-                f"from a different encoder {identity}"
-            )
-        want = {
-            "fragment_length": self.config.fragment_length,
-            "stride": self.config.stride,
-            "cameras": list(cameras),
-        }
-        for key, value in want.items():
-            if m[key] != value:
-                raise BankError(
-                    f"bank {self.root} has {key}={m[key]!r}; refusing to append with {key}={value!r}"
-                )
-
-    def _discard_uncommitted(self) -> None:
-        m = self.manifest
-        keep = {seg["file"] for seg in m["segments"]}
-        for p in (self.root / SEGMENTS_DIR).glob("*.parquet") if (self.root / SEGMENTS_DIR).is_dir() else []:
-            if f"{SEGMENTS_DIR}/{p.name}" not in keep:
-                p.unlink()
-        index_file = (m.get("index") or {}).get("file")
-        for p in self.root.glob("index-*.faiss"):
-            if p.name != index_file:
-                p.unlink()
-        for p in [*self.root.glob(".*.tmp"), *self.root.glob(f"{SEGMENTS_DIR}/.*.tmp")]:
-            p.unlink()
-        rows = int(m["vectors"]["rows"])
-        (n, _), _ = vectors_shape(self.root / VECTORS)
-        if n != rows:
-            vectors_open(self.root / VECTORS, rows)  # raises if committed rows are missing
-            vectors_set_rows(self.root / VECTORS, rows)
-
-    def _committed_episodes(self) -> set[tuple[str, str]]:
-        out: set[tuple[str, str]] = set()
-        for seg in self.manifest["segments"]:
-            t = read_segment(
-                self.root / seg["file"], columns=["source", "episode_id"], expect_rows=seg["rows"]
-            )
-            out.update(zip(t.column("source").to_pylist(), t.column("episode_id").to_pylist(), strict=True))
-        return out
-
-    def commit(
-        self,
-        fragments: Sequence[Fragment],
-        instr: np.ndarray,
-        obs: np.ndarray,
-        memory: np.ndarray,
-        episodes: Sequence[EpisodeInfo],
-        origin: dict[str, dict],
-    ) -> None:
-        """Commits whole episodes' fragments as one segment: Parquet file, vector rows, then the manifest."""
-        if not fragments:
-            return
-        m = self.manifest
-        first = int(m["vectors"]["rows"])
-        name = f"{SEGMENTS_DIR}/seg-{len(m['segments']):06d}.parquet"
-        write_segment(self.root / name, fragments_table(fragments, first, instr, obs))
-        vectors_append(self.root / VECTORS, first, memory)
-        vecs = vectors_open(self.root / VECTORS, first + len(fragments))
-        m["segments"].append(
-            {
-                "file": name,
-                "rows": len(fragments),
-                "first_id": first,
-                "sha256": sha256_file(self.root / name),
-                "vectors_sha256": sha256_rows(vecs, first, first + len(fragments)),
-            }
-        )
-        m["vectors"]["rows"] = first + len(fragments)
-        _count_into(m, fragments, episodes, origin)
-        write_manifest(self.root, m)
-        self.committed.update((e.source, e.episode_id) for e in episodes)
-
-    def finalize_index(self) -> dict:
-        """Brings the FAISS index up to date with every committed row (incremental add where possible)."""
-        m = self.manifest
-        n = int(m["vectors"]["rows"])
-        old = m.get("index")
-        if old and old["rows"] == n:
-            return old
-        vecs = vectors_open(self.root / VECTORS, n)
-        cfg = self.config.index
-        kind = cfg.resolve_kind(n)
-        if old and cfg.kind == "auto" and "flat" not in (kind, old["kind"]):
-            kind = old["kind"]  # keep the approximate kind the bank's data chose (see build_tuned)
-        if old and old["kind"] == kind and (kind != "ivf" or n <= 2 * old["rows"]):
-            index = vindex.load_index(self.root / old["file"])
-            vindex.add_rows(index, vecs, index.ntotal)
-            tuned, recall = vindex.tune_search(index, vecs, cfg)
-        else:
-            index, tuned, recall = vindex.build_tuned(vecs, cfg, kind)
-        kind = vindex.index_kind(index)
-        name = f"index-{n:09d}.faiss"
-        vindex.save_index(index, self.root / name)
-        m["index"] = {
-            "file": name,
-            "kind": kind,
-            "rows": n,
-            "sha256": sha256_file(self.root / name),
-            "config": tuned.to_dict(),
-            "measured_recall@10": round(recall, 4),
-        }
-        write_manifest(self.root, m)
-        if old and old["file"] != name:
-            (self.root / old["file"]).unlink(missing_ok=True)
-        return m["index"]
-
-    def close(self) -> None:
-        if not self._lock.closed:
-            fcntl.flock(self._lock, fcntl.LOCK_UN)
-            self._lock.close()
-
-
-def _count_into(
-    m: dict, fragments: Sequence[Fragment], episodes: Sequence[EpisodeInfo], origin: dict
-) -> None:
-    for e in episodes:
-        src = m["sources"].setdefault(e.source, {"episodes": 0, "fragments": 0, "datasets": {}})
-        src["episodes"] += 1
-        src["datasets"].update(origin.get(e.source, {}))
-        emb = m["embodiments"].setdefault(e.embodiment.name, {"fragments": 0, "spec": e.embodiment.to_dict()})
-        emb["spec"] = e.embodiment.to_dict()
-    for f in fragments:
-        m["sources"][f.source]["fragments"] += 1
-        m["tasks"][f.task] = m["tasks"].get(f.task, 0) + 1
-        m["embodiments"][f.embodiment]["fragments"] += 1
-    m["counts"] = {
-        "fragments": int(m["vectors"]["rows"]),
-        "episodes": int(m["counts"]["episodes"]) + len(episodes),
-        "segments": len(m["segments"]),
-    }
-
-
-def _pending_episodes(
-    sources: Sequence[tuple[str, EpisodeSource]], committed: set[tuple[str, str]]
-) -> Iterator[tuple[str, int]]:
-    for name, ds in sources:
-        for i in range(len(ds)):
-            meta = ds.episode_meta(i)
-            if (str(meta["source"]), str(meta["episode_id"])) not in committed:
-                yield name, i
-
-
 class _Pending:
     """Fragments of whole episodes waiting to be committed; encoded every ``batch_size`` fragments so that
     the episodes' frames can be freed early."""
@@ -323,13 +98,16 @@ class _Pending:
         self.writer, self.cameras, self.fingerprints = writer, cameras, fingerprints
         self.raw: list[Fragment] = []
         self.done: list[Fragment] = []
+        self.keys: list[str] = []
         self.arrays: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self.episodes: list[EpisodeInfo] = []
 
-    def add(self, ep: Episode) -> None:
+    def add(self, ep: Episode, key: str) -> None:
         cfg = self.writer.config
-        self.raw += make_fragments(ep, cfg.fragment_length, cfg.stride, cameras=self.cameras)
-        self.episodes.append(EpisodeInfo(ep.source, ep.episode_id, ep.embodiment))
+        fragments = make_fragments(ep, cfg.fragment_length, cfg.stride, cameras=self.cameras)
+        self.raw += fragments
+        self.keys += [key] * len(fragments)
+        self.episodes.append(EpisodeInfo(ep.source, ep.episode_id, key, ep.embodiment))
         shapes = self.writer.manifest.setdefault("image_shapes", {})
         for cam in self.cameras:
             shapes.setdefault(cam, list(ep.images[cam].shape[1:3]))
@@ -349,9 +127,37 @@ class _Pending:
     def commit(self) -> None:
         self.encode()
         if self.done:
-            instr, obs, memory = (np.concatenate(a) for a in zip(*self.arrays, strict=True))
-            self.writer.commit(self.done, instr, obs, memory, self.episodes, self.fingerprints)
-        self.done, self.arrays, self.episodes = [], [], []
+            arrays = tuple(np.concatenate(a) for a in zip(*self.arrays, strict=True))
+            self.writer.commit(self.done, self.keys, arrays, self.episodes, self.fingerprints)  # type: ignore[arg-type]
+        self.done, self.keys, self.arrays, self.episodes = [], [], [], []
+
+
+def _write(
+    writer: BankWriter,
+    sources: Sequence[tuple[str, EpisodeSource]],
+    todo: list[tuple[str, int, str]],
+    cameras: list[str],
+    fingerprints: dict | None,
+    progress: bool,
+) -> None:
+    by_name = dict(sources)
+    pending = _Pending(writer, cameras, fingerprints or {})
+    for name, i, key in tqdm(todo, desc=f"bank -> {writer.root}", unit="episode", disable=not progress):
+        pending.add(by_name[name].load_episode(i, cameras=cameras), key)
+    pending.commit()
+
+
+def _episodes(sources: Sequence[tuple[str, EpisodeSource]]) -> list[tuple[str, int, str]]:
+    """``(source name, episode index, episode key)`` of every episode of the sources, in order; an episode
+    that appears twice (the same content in two sources) is listed once."""
+    out, seen = [], set()
+    for name, ds in sources:
+        for i in range(len(ds)):
+            key = ds.episode_key(i)
+            if key not in seen:
+                seen.add(key)
+                out.append((name, i, key))
+    return out
 
 
 def build_bank(
@@ -364,6 +170,10 @@ def build_bank(
 ) -> dict:
     """Builds (or resumes, or appends to) the bank at ``out`` from ``sources``.
 
+    Episodes already in the bank (by content identity) are skipped, and the manifest's
+    ``skipped_episodes`` says how many. A build that fails before it commits anything to a new bank leaves
+    no bank behind.
+
     Args:
         out: bank directory.
         sources: ``(name, dataset)`` pairs; ``name`` (e.g. the dataset path) labels progress and fingerprints.
@@ -373,19 +183,62 @@ def build_bank(
         progress: show a tqdm bar.
 
     Returns:
-        the final manifest.
+        the final manifest, with ``skipped_episodes``: episodes of the sources that were already in the bank.
     """
     cameras = _cameras(Path(out), sources, config)
     writer = BankWriter(out, encoder, config, cameras)
     try:
-        todo = list(_pending_episodes(sources, writer.committed))
-        by_name = dict(sources)
-        pending = _Pending(writer, cameras, fingerprints or {})
-        for name, i in tqdm(todo, desc=f"bank build -> {out}", unit="episode", disable=not progress):
-            pending.add(by_name[name].load_episode(i, cameras=cameras))
-        pending.commit()
-        writer.finalize_index()
-        return writer.manifest
+        every = _episodes(sources)
+        todo = [e for e in every if e[2] not in writer.committed]
+        _write(writer, sources, todo, cameras, fingerprints, progress)
+        manifest = writer.finish()
+    except BaseException:
+        if writer.created and not writer.manifest["segments"]:
+            writer.remove_if_new()
+        writer.close()
+        raise
+    writer.close()
+    return {**manifest, "skipped_episodes": len(every) - len(todo)}
+
+
+def add_episodes(
+    bank: str | Path,
+    sources: Sequence[tuple[str, EpisodeSource]],
+    encoder: Any,
+    fingerprints: dict[str, dict] | None = None,
+    progress: bool = True,
+) -> dict:
+    """Appends the episodes of ``sources`` to an existing, complete bank, all at once (``raea bank add``).
+
+    The new fragments are retrievable as soon as it returns: the index is brought up to date only when the
+    rows outside it grow past :data:`~raea.bank.writer.INDEX_LAG`; until then they are searched exactly.
+    The manifest is written once, at the end, so a killed add leaves the bank as it was.
+
+    Raises:
+        BankError: the bank is missing or incomplete, the encoder or fragment parameters differ, a source
+            holds no episode, or an episode is already in the bank (nothing is added then).
+    """
+    manifest = read_manifest(Path(bank))
+    config = BuildConfig(
+        fragment_length=int(manifest["fragment_length"]),
+        stride=int(manifest["stride"]),
+        index=vindex.IndexConfig(
+            **{k: v for k, v in (manifest.get("index") or {}).get("config", {}).items()}
+        ),
+    )
+    writer = BankWriter(bank, encoder, config, list(manifest["cameras"]), atomic=True)
+    try:
+        todo = _episodes(sources)
+        if not todo:
+            raise BankError("the sources hold no episode to add")
+        dupes = [(name, i) for name, i, key in todo if key in writer.committed]
+        if dupes:
+            name, i = dupes[0]
+            raise BankError(
+                f"{len(dupes)} episode(s) are already in the bank {bank} (e.g. episode {i} of {name}); nothing was added"
+            )
+        _write(writer, sources, todo, list(manifest["cameras"]), fingerprints, progress)
+        return writer.finish(reindex=False)
     finally:
         writer.close()
 

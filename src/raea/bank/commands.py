@@ -1,6 +1,7 @@
 """``raea bank``: build, inspect, verify and query a policy memory bank (paper §3.2).
 
 raea bank build --source DIR [--source DIR ...] --out BANK [--fragment-length 16] [--stride 8]
+raea bank add --bank BANK --source DIR [--source DIR ...]   # append to a finished bank, all at once
 raea bank info --bank BANK
 raea bank verify --bank BANK          # exit status 1 on any corruption, naming the file
 raea bank query --bank BANK --text "push the button down from above" --k 4
@@ -16,7 +17,7 @@ from typing import Annotated, Any
 import numpy as np
 import tyro
 
-from raea.bank.build import DEFAULT_FRAGMENT_LENGTH, DEFAULT_STRIDE, BuildConfig, build_bank
+from raea.bank.build import DEFAULT_FRAGMENT_LENGTH, DEFAULT_STRIDE, BuildConfig, add_episodes, build_bank
 from raea.bank.filters import Filter
 from raea.bank.index import IndexConfig
 from raea.bank.manifest import BankError
@@ -83,6 +84,25 @@ class BuildCmd:
 
 def _cameras(spec: str | None) -> tuple[str, ...] | None:
     return None if spec is None else tuple(c.strip() for c in spec.split(",") if c.strip())
+
+
+@dataclass(frozen=True)
+class AddCmd:
+    """Append the episodes of datasets to a finished bank, all at once (its fragments are retrievable at once)."""
+
+    bank: Path
+    """Bank directory (a finished build)."""
+    source: Annotated[tuple[Path, ...], tyro.conf.UseAppendAction]
+    """Dataset folder; repeat the flag for several. An episode already in the bank is refused."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def __post_init__(self) -> None:
+        _folder("--bank", self.bank)
+        if not self.source:
+            raise BankError("give at least one --source dataset")
+        for src in self.source:
+            _folder("--source", src)
 
 
 @dataclass(frozen=True)
@@ -163,9 +183,34 @@ def run_build(cmd: BuildCmd) -> int:
     )
     m = build_bank(cmd.out, datasets, encoder, cfg, fingerprints=fps, progress=cmd.progress)
     c = m["counts"]
+    skipped = (
+        f"; {m['skipped_episodes']} episode(s) of the sources were already in it"
+        if m["skipped_episodes"]
+        else ""
+    )
     print(
         f"{cmd.out}: {c['fragments']} fragments from {c['episodes']} episodes, {len(m['tasks'])} tasks, "
-        f"index {m['index']['kind']}"
+        f"index {m['index']['kind']}{skipped}"
+    )
+    return 0
+
+
+def run_add(cmd: AddCmd) -> int:
+    """The ``raea bank add`` stage: appends the sources' episodes to the bank in one commit; prints its counts."""
+    from raea.datasets import open_dataset
+
+    before = MemoryBank.open(cmd.bank)
+    datasets = [(str(p.resolve()), open_dataset(p)) for p in cmd.source]
+    fps: dict[str, dict] = {}
+    for name, ds in datasets:
+        fps.setdefault(ds.source, {})[name] = _fingerprint(Path(name))
+    m = add_episodes(
+        cmd.bank, datasets, _encoders(before.manifest["encoder"]), fingerprints=fps, progress=cmd.progress
+    )
+    c = m["counts"]
+    added = c["fragments"] - len(before)
+    print(
+        f"{cmd.bank}: +{added} fragments from {c['episodes'] - before.manifest['counts']['episodes']} episodes; now {c['fragments']} fragments"
     )
     return 0
 

@@ -6,14 +6,22 @@ query's own episode; both are expressed as a :class:`Filter` and turned into a b
 
 from __future__ import annotations
 
-import difflib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields
 
 import numpy as np
 
-FILTER_FIELDS = ("sources", "tasks", "embodiments", "episodes")
-_COLUMN = {"sources": "source", "tasks": "task", "embodiments": "embodiment", "episodes": "episode_id"}
+from raea.bank.manifest import BankError
+from raea.errors import suggest
+
+FILTER_FIELDS = ("sources", "tasks", "embodiments", "episodes", "episode_keys")
+_COLUMN = {
+    "sources": "source",
+    "tasks": "task",
+    "embodiments": "embodiment",
+    "episodes": "episode_id",
+    "episode_keys": "episode_key",
+}
 
 
 def _as_names(name: str, value: object) -> frozenset[str] | None:
@@ -37,13 +45,15 @@ class Filter:
     """A constraint on which fragments may be returned; a field left ``None`` constrains nothing.
 
     As ``include``, a fragment must match every given field; as ``exclude``, a fragment matching ANY given
-    field is removed. ``episodes`` holds ``Episode.episode_id`` values.
+    field is removed. ``episodes`` holds ``Episode.episode_id`` values; ``episode_keys`` holds episodes'
+    content identities (:meth:`raea.datasets.EpisodeSource.episode_key`), which no two episodes share.
     """
 
     sources: frozenset[str] | None = None
     tasks: frozenset[str] | None = None
     embodiments: frozenset[str] | None = None
     episodes: frozenset[str] | None = None
+    episode_keys: frozenset[str] | None = None
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -70,12 +80,9 @@ class Categorical:
         return np.asarray(self.categories, dtype=object)[self.codes]
 
 
-def _unknown_error(field: str, names: Iterable[str], known: list[str]) -> ValueError:
-    parts = []
-    for n in sorted(names):
-        close = difflib.get_close_matches(n, known, n=3)
-        parts.append(f"{n!r}" + (f" (did you mean {', '.join(map(repr, close))}?)" if close else ""))
-    return ValueError(f"include filter names {field} not in the bank: {', '.join(parts)}")
+def _unknown_error(field: str, names: Iterable[str], known: list[str]) -> BankError:
+    parts = [f"{n!r}.{suggest(n, known)}" for n in sorted(names)]
+    return BankError(f"include filter names {field} not in the bank: {' '.join(parts)}")
 
 
 def allowed_mask(
@@ -84,7 +91,7 @@ def allowed_mask(
     """Boolean ``(n,)`` mask of rows that pass ``include`` and not ``exclude``; ``None`` when unfiltered.
 
     Raises:
-        ValueError: an ``include`` name that no fragment carries (with close matches); exclusions of names
+        BankError: an ``include`` name that no fragment carries (with close matches); exclusions of names
             the bank does not hold are fine (nothing to remove).
     """
     if (include is None or include.is_empty()) and (exclude is None or exclude.is_empty()):

@@ -2,8 +2,7 @@
 
 The bank's memory vectors are L2-normalised, so inner product is cosine similarity. Small banks use an exact
 ``faiss.IndexFlatIP``; above :attr:`IndexConfig.flat_threshold` rows an approximate index (IVF-Flat by
-default, HNSW as the alternative) is built; ``benchmarks/bench_index.py`` measured the trade-offs (1M
-clustered vectors, d=512: IVF-Flat with sqrt(N) cells, nprobe 4: recall@10 1.0, single-query p50 0.64 ms).
+default, HNSW as the alternative) is built (the trade-offs are measured in BENCHMARKS.md, "Vector index").
 
 Filtering (faiss has no metadata filter) is done with an ``IDSelectorBitmap`` passed to the search, a
 post-filter that drops any id outside the allowed set (so nothing can leak even if the index misbehaves),
@@ -46,11 +45,8 @@ class IndexConfig:
     """
 
     kind: str = "auto"
-    flat_threshold: int = (
-        20_000  # bench_index.py: flat single-query p50 ~4 ms at 20k, ~18 ms at 100k; HNSW ~0.3 ms
-    )
-    ann_kind: str = "ivf"  # bench_index.py at 1M: IVF-Flat nprobe 4 recall@10 1.0 at p50 0.64 ms, build 57 s;
-    # HNSW (M 32, efConstruction 40) reached only 0.81 at efSearch 128 (p50 1.2 ms) after a 30-min build
+    flat_threshold: int = 20_000  # exact search stays near 4 ms per single query up to here
+    ann_kind: str = "ivf"  # at 1M: recall@10 1.0 at p50 0.64 ms; HNSW missed the recall aim
     hnsw_m: int = 32
     hnsw_ef_construction: int = 40
     hnsw_ef_search: int = 64
@@ -269,8 +265,7 @@ def tune_search(
 ) -> tuple[IndexConfig, float]:
     """Raises ``ivf_nprobe`` / ``hnsw_ef_search`` (doubling) until recall@10 against exact search reaches
     ``target`` on ``sample`` of the bank's own rows used as queries (how clustered a bank is decides what an
-    approximate index needs: bench_index.py measured recall 1.0 or 0.49 at the same nprobe on tight or loose
-    clusters).
+    approximate index needs: the same nprobe gave recall 1.0 on tight and 0.49 on loose clusters).
 
     Returns:
         the config to search with, and the recall@10 it measured.
@@ -303,7 +298,7 @@ def build_tuned(
     """Builds a ``kind`` index and tunes its search width (:func:`tune_search`).
 
     With ``config.kind == "auto"``, an IVF index that needs more than 1/16 of its cells to reach the target
-    recall (diffuse data, where IVF degenerates towards exhaustive search: bench_index.py measured nprobe 256
+    recall (diffuse data, where IVF degenerates towards exhaustive search: nprobe 256
     of 316 cells, p50 14.6 ms, on loose clusters at 100k) is replaced by HNSW, which stays sub-millisecond
     there (recall 0.95 at efSearch 64, p50 0.54 ms).
 

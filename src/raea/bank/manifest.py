@@ -25,8 +25,11 @@ import numpy as np
 
 from raea.atomic import write_bytes_atomic
 from raea.errors import UserError
+from raea.integrity import sha256_strings
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: fragments carry their episode's content identity (``episode_key``); the manifest says whether the bank
+is ``complete`` (a finished build or add) and records the vectors' ``digest``."""
 FORMAT_NAME = "raea-memory-bank"
 MANIFEST = "manifest.json"
 VECTORS = "vectors.npy"
@@ -35,15 +38,6 @@ SEGMENTS_DIR = "segments"
 
 class BankError(UserError):
     """A bank directory is missing, corrupt or incompatible; the message names the file and the value."""
-
-
-def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def sha256_rows(vectors: np.ndarray, lo: int, hi: int, chunk: int = 65_536) -> str:
@@ -85,7 +79,7 @@ def read_manifest(root: Path) -> dict[str, Any]:
     if manifest.get("schema_version") != SCHEMA_VERSION:
         raise BankError(
             f"{path}: schema_version {manifest.get('schema_version')!r} is not supported (this raea reads "
-            f"{SCHEMA_VERSION})"
+            f"{SCHEMA_VERSION}); rebuild the bank with raea bank build"
         )
     return manifest
 
@@ -120,7 +114,13 @@ def new_manifest(
         "segments": [],
         "vectors": {"file": VECTORS, "rows": 0},
         "index": None,
+        "complete": False,
     }
+
+
+def vectors_digest(manifest: Mapping[str, Any]) -> str:
+    """The vectors file's content identity: the hash of its segments' row checksums, in order."""
+    return sha256_strings(seg["vectors_sha256"] for seg in manifest["segments"])
 
 
 # ---- vectors.npy, appended in place ------------------------------------------------------------------

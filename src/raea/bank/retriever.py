@@ -15,13 +15,8 @@
 - Leakage guard: include/exclude :class:`~raea.bank.filters.Filter`; training passes the query's own episode
   in ``exclude``.
 
-Measured (``benchmarks/bench_retrieval.py``, 50 Meta-World tasks, held-out episodes, unseen paraphrases,
-text+image queries, k=4): our fused memory vectors of one task and instruction are mostly > 0.9 similar,
-so the paper's threshold 0.9 raises the distinct episodes in the top-4 from 2.38 to 3.27 but lowers
-same-task precision@4 from 0.87 to 0.435 and top-1 from 0.915 to 0.565 (the best match of a held-out query
-is often > 0.9 similar to the query itself); 0.97 gives 0.70 / 0.905 / 2.55 episodes, 0.99 gives
-0.84 / 0.915 / 2.35. The default stays the paper's 0.9; which one helps the policy is for the training runs
-to decide.
+The diversity threshold defaults to the paper's 0.9; what it does to retrieval precision and episode
+coverage is measured in BENCHMARKS.md ("Retrieval quality").
 """
 
 from __future__ import annotations

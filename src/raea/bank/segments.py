@@ -19,8 +19,18 @@ from raea.atomic import write_bytes_atomic
 from raea.bank.manifest import BankError
 from raea.schema import MAX_DIM, Fragment
 
-META_COLUMNS = ("fragment_id", "source", "episode_id", "task", "embodiment", "start", "length", "instruction")
-STRING_COLUMNS = ("source", "episode_id", "task", "embodiment", "instruction")
+META_COLUMNS = (
+    "fragment_id",
+    "source",
+    "episode_id",
+    "episode_key",
+    "task",
+    "embodiment",
+    "start",
+    "length",
+    "instruction",
+)
+STRING_COLUMNS = ("source", "episode_id", "episode_key", "task", "embodiment", "instruction")
 
 
 def _fixed(values: np.ndarray, width: int, dtype: pa.DataType) -> pa.FixedSizeListArray:
@@ -29,16 +39,22 @@ def _fixed(values: np.ndarray, width: int, dtype: pa.DataType) -> pa.FixedSizeLi
 
 
 def fragments_table(
-    fragments: Sequence[Fragment], first_id: int, instr_vec: np.ndarray, obs_vec: np.ndarray
+    fragments: Sequence[Fragment],
+    first_id: int,
+    instr_vec: np.ndarray,
+    obs_vec: np.ndarray,
+    keys: Sequence[str],
 ) -> pa.Table:
-    """The Arrow table of one segment: metadata, padded action/proprio chunks and raw encoder features."""
+    """The Arrow table of one segment: metadata (with each fragment's episode key), padded action/proprio
+    chunks and raw encoder features."""
     n = len(fragments)
-    assert instr_vec.shape[0] == n and obs_vec.shape[0] == n, "one feature row per fragment"
+    assert instr_vec.shape[0] == n and obs_vec.shape[0] == n and len(keys) == n, "one row per fragment"
     length = fragments[0].actions.shape[0]
     cols: dict[str, pa.Array] = {
         "fragment_id": pa.array(np.arange(first_id, first_id + n, dtype=np.int64)),
         "source": pa.array([f.source for f in fragments], pa.string()),
         "episode_id": pa.array([f.episode_id for f in fragments], pa.string()),
+        "episode_key": pa.array(list(keys), pa.string()),
         "task": pa.array([f.task for f in fragments], pa.string()),
         "embodiment": pa.array([f.embodiment for f in fragments], pa.string()),
         "start": pa.array([f.start for f in fragments], pa.int64()),
@@ -58,7 +74,7 @@ def fragments_table(
 def write_segment(path: Path, table: pa.Table) -> None:
     """Writes a segment atomically."""
     buf = io.BytesIO()
-    pq.write_table(table, buf, compression="zstd")
+    pq.write_table(table, buf, compression="zstd", write_page_checksum=True)
     write_bytes_atomic(path, buf.getvalue())
 
 
@@ -69,7 +85,9 @@ def read_segment(
     if not path.is_file():
         raise BankError(f"segment {path} is missing")
     try:
-        table = pq.read_table(path, columns=list(columns) if columns is not None else None)
+        table = pq.read_table(
+            path, columns=list(columns) if columns is not None else None, page_checksum_verification=True
+        )
     except (pa.ArrowException, OSError) as e:
         raise BankError(f"segment {path} is unreadable ({e}); it is corrupt") from e
     if expect_rows is not None and table.num_rows != expect_rows:

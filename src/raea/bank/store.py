@@ -66,10 +66,33 @@ class MemoryBank:
         self._payload: dict[str, np.ndarray] | None = None
 
     @classmethod
-    def open(cls, path: str | Path, index_config: vindex.IndexConfig | None = None) -> MemoryBank:
-        """Opens the bank at ``path``; raises :class:`BankError` if it is missing or inconsistent."""
+    def open(
+        cls, path: str | Path, index_config: vindex.IndexConfig | None = None, check: str = "cheap"
+    ) -> MemoryBank:
+        """Opens the bank at ``path``.
+
+        Only a complete bank opens (a finished build or add). Its files are checked against the manifest's
+        checksums: ``check="cheap"`` (default) trusts files unchanged since their last full check,
+        ``"full"`` hashes them all.
+
+        Raises:
+            BankError: the bank is missing, incomplete, corrupt or inconsistent (the message names the file).
+        """
+        from raea.bank.verify import check_files
+
         root = Path(path)
-        return cls(root, read_manifest(root), index_config)
+        manifest = read_manifest(root)
+        if not manifest.get("complete"):
+            raise BankError(
+                f"bank {root} is not complete: its build was interrupted or failed; rerun the same "
+                "'raea bank build' to finish it"
+            )
+        if check != "none":
+            problems = check_files(root, manifest, full=check == "full")
+            if problems:
+                more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+                raise BankError(f"{problems[0]}{more}; run 'raea bank verify --bank {root}'")
+        return cls(root, manifest, index_config)
 
     def _load_index(self) -> Any:
         info = self.manifest.get("index")
@@ -114,6 +137,10 @@ class MemoryBank:
     def episodes(self) -> set[str]:
         """Episode ids of the bank's fragments."""
         return set(self._columns["episode_id"].categories)
+
+    def episode_keys(self) -> set[str]:
+        """Content identities of the bank's episodes (:meth:`raea.datasets.EpisodeSource.episode_key`)."""
+        return set(self._columns["episode_key"].categories)
 
     def sources(self) -> set[str]:
         """Source dataset names of the bank's fragments."""

@@ -16,12 +16,12 @@ from raea.bank import index as vindex
 from raea.bank.manifest import (
     BankError,
     read_manifest,
-    sha256_file,
     sha256_rows,
     vectors_open,
     vectors_shape,
 )
 from raea.bank.segments import read_segment
+from raea.integrity import Stamps, check_file, sha256_file
 
 
 def _check_segments(root: Path, m: dict, progress: bool) -> list[str]:
@@ -59,7 +59,9 @@ def _check_segments(root: Path, m: dict, progress: bool) -> list[str]:
     return problems
 
 
-def _check_vectors(root: Path, m: dict) -> list[str]:
+def _check_vectors(root: Path, m: dict, committed_only: bool = False) -> list[str]:
+    """Problems of the vectors file; ``committed_only`` ignores rows past the committed ones (a killed add
+    leaves them, and readers never see them)."""
     path = root / m["vectors"]["file"]
     rows = int(m["vectors"]["rows"])
     try:
@@ -68,7 +70,7 @@ def _check_vectors(root: Path, m: dict) -> list[str]:
     except (BankError, OSError) as e:
         return [f"{path}: {e}"]
     problems = []
-    if n != rows:
+    if n != rows and not committed_only:
         problems.append(
             f"{path}: holds {n} rows, the manifest commits {rows} (an interrupted build? rerun it)"
         )
@@ -109,14 +111,52 @@ def _check_index(root: Path, m: dict) -> list[str]:
     return problems
 
 
+def check_files(root: Path, m: dict, full: bool = False) -> list[str]:
+    """The consumers' check of a bank's committed files against the manifest's checksums (empty: all
+    match): segments and the index by their sha256, the vectors by their segments' row checksums. With
+    ``full=False`` a file unchanged since its last full check is trusted (:class:`raea.integrity.Stamps`)."""
+    stamps = Stamps(root)
+    problems = []
+    for seg in m["segments"]:
+        problem = check_file(root / seg["file"], seg["sha256"], stamps=None if full else stamps)
+        problems += [problem] if problem else []
+        if not problem and full:
+            stamps.record(root / seg["file"], seg["sha256"])
+    vectors, digest = root / m["vectors"]["file"], m["vectors"].get("digest")
+    if not digest or full or not stamps.trusted(vectors, digest):
+        bad = _check_vectors(root, m, committed_only=True)
+        problems += bad
+        if not bad and digest:
+            stamps.record(vectors, digest)
+    index = m.get("index")
+    if index:
+        problem = check_file(root / index["file"], index["sha256"], stamps=None if full else stamps)
+        problems += [problem] if problem else []
+    stamps.save()
+    return problems
+
+
 def verify_bank(root: str | Path, progress: bool = True) -> list[str]:
-    """All problems found in the bank at ``root`` (empty list = healthy); each names the file."""
+    """All problems found in the bank at ``root`` (empty list = healthy); each names the file.
+
+    Raises:
+        BankError: ``root`` holds no bank at all (no manifest; nothing to verify).
+    """
     root = Path(root)
+    if not (root / "manifest.json").is_file():
+        raise BankError(f"{root} is not a memory bank: it has no manifest.json; nothing to verify")
     try:
         m = read_manifest(root)
     except BankError as e:
         return [str(e)]
+    incomplete = (
+        []
+        if m.get("complete")
+        else [f"{root}: the bank is not complete (its build was interrupted or failed; rerun it)"]
+    )
     try:
-        return _check_segments(root, m, progress) + _check_vectors(root, m) + _check_index(root, m)
+        return (
+            incomplete + _check_segments(root, m, progress) + _check_vectors(root, m) + _check_index(root, m)
+        )
     except (KeyError, TypeError) as e:
         return [f"{root / 'manifest.json'}: malformed field ({e!r})"]

@@ -50,7 +50,7 @@ class MLPConfig:
         use_proprio: feed proprioception next to the image features.
         seed: training seed (weights init and batch sampling).
         threads: torch threads while training. One is the default: for a net this small, a second thread
-            only adds synchronisation (measured on the 2-core machine under load: 42 vs 528 ms per step).
+            only adds synchronisation (BENCHMARKS.md, "Baselines").
     """
 
     hidden: int = 256

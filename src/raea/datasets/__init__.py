@@ -63,6 +63,10 @@ class EpisodeSource(Protocol):
         """Cheap per-episode facts (no frames): index, length, task, episode_id, seed, instructions, ..."""
         ...
 
+    def episode_key(self, i: int) -> str:
+        """Episode ``i``'s identity across datasets (a content hash)."""
+        ...
+
     def load_episode(self, i: int, cameras: Sequence[str] | None = None, images: bool = True) -> Episode:
         """Episode ``i`` with the frames of ``cameras`` (default: all; none when ``images`` is False)."""
         ...

@@ -69,7 +69,11 @@ ACTION = "action"
 ENV_STATE = "observation.environment_state"
 POINTCLOUD = "observation.pointcloud"
 RAEA_FORMAT = "raea-lerobot"
-RAEA_FORMAT_VERSION = 1
+RAEA_FORMAT_VERSION = 2
+"""2: every episode's row in ``meta/episodes`` records its files' sha256 and sizes (``raea/files``,
+``raea/sha256``, ``raea/sizes``), and every parquet file carries page checksums."""
+PARQUET = {"compression": "snappy", "write_page_checksum": True}
+"""How raea writes parquet: snappy (as LeRobot does) with page checksums, which readers verify."""
 
 DEFAULT_FEATURES: dict[str, dict[str, Any]] = {
     "timestamp": {"dtype": "float32", "shape": [1], "names": None},
@@ -98,7 +102,7 @@ def write_json(path: Path, data: Any, sync: bool = True) -> None:
 def write_parquet(path: Path, table: pa.Table) -> None:
     """Writes ``table`` to ``path`` atomically and durably (snappy, as LeRobot does)."""
     with atomic_path(path, fsync_parent=True) as tmp:
-        pq.write_table(table, tmp, compression="snappy")
+        pq.write_table(table, tmp, **PARQUET)
 
 
 # ---------------------------------------------------------------------------------------- checked reads
@@ -137,7 +141,9 @@ def read_parquet(path: Path, columns: Sequence[str] | None = None) -> pa.Table:
             missing = [c for c in columns if c not in have]
             if missing:
                 raise DatasetError(f"{path}: missing column(s) {missing}; it has {sorted(have)}")
-        return pq.read_table(path, columns=list(columns) if columns is not None else None)
+        return pq.read_table(
+            path, columns=list(columns) if columns is not None else None, page_checksum_verification=True
+        )
     except (pa.ArrowException, OSError) as e:
         size = path.stat().st_size
         raise DatasetError(

@@ -147,25 +147,8 @@ def meta_schema(features: Mapping[str, Any]) -> pa.Schema:
         ("raea/seed", i64),
         ("raea/success", pa.list_(pa.bool_())),
         ("raea/audio", pa.list_(pa.string())),
+        ("raea/files", pa.list_(pa.string())),
+        ("raea/sha256", pa.list_(pa.string())),
+        ("raea/sizes", pa.list_(pa.int64())),
     ]
     return pa.schema(fields)
-
-
-def diff(on_disk: Any, wanted: Any, where: str) -> list[str]:
-    """Human-readable differences between two JSON-like values (``where`` names the key path)."""
-    if isinstance(on_disk, Mapping) and isinstance(wanted, Mapping):
-        out: list[str] = []
-        for k in sorted(set(on_disk) | set(wanted), key=str):
-            if k not in on_disk:
-                out.append(f"{where}.{k}: missing on disk, {wanted[k]!r} requested")
-            elif k not in wanted:
-                out.append(f"{where}.{k}: {on_disk[k]!r} on disk, not requested")
-            else:
-                out += diff(on_disk[k], wanted[k], f"{where}.{k}")
-        return out
-    same = (
-        list(on_disk) == list(wanted)
-        if isinstance(on_disk, list | tuple) and isinstance(wanted, list | tuple)
-        else on_disk == wanted
-    )
-    return [] if same else [f"{where}: {on_disk!r} on disk, {wanted!r} requested"]

@@ -22,6 +22,7 @@ import pyarrow.parquet as pq
 
 from raea.datasets import format as fmt
 from raea.datasets.audio import read_wav
+from raea.datasets.checksums import check_files, episode_key
 from raea.datasets.format import DatasetError
 from raea.datasets.video import decode_video
 from raea.schema import EmbodimentSpec, Episode, SchemaError
@@ -40,12 +41,21 @@ class LeRobotDataset:
         embodiment: overrides the embodiment (needed for robots with more than 9 action/proprio
             dims, which must say how dims map to the 9 slots).
         source: the ``source`` of a dataset without raea extras (default: the folder name).
+        check: re-check the episodes' stored checksums on opening: ``"cheap"`` (default: files unchanged
+            since their last full check are trusted), ``"full"`` (hash every file) or ``"none"``.
 
     Raises:
-        DatasetError: missing or malformed metadata, or an unsupported ``codebase_version``.
+        DatasetError: missing or malformed metadata, an unsupported ``codebase_version``, or a file whose
+            checksum does not match.
     """
 
-    def __init__(self, root: str | Path, embodiment: EmbodimentSpec | None = None, source: str | None = None):
+    def __init__(
+        self,
+        root: str | Path,
+        embodiment: EmbodimentSpec | None = None,
+        source: str | None = None,
+        check: str = "cheap",
+    ):
         self.root = Path(root)
         if not self.root.is_dir():
             raise DatasetError(f"{self.root}: dataset folder not found")
@@ -77,8 +87,12 @@ class LeRobotDataset:
         }
         self.cameras: list[str] = list(self._camera_keys)
         self._embodiment_override = embodiment
-        if self.version == fmt.V30:
-            self.tasks: list[str] = fmt.read_tasks(self.root / fmt.TASKS_PATH)
+        self.tasks: list[str] = []
+        self._episodes: list[dict[str, Any]] = []
+        if self.version == fmt.V30 and self._no_episodes_yet():
+            pass
+        elif self.version == fmt.V30:
+            self.tasks = fmt.read_tasks(self.root / fmt.TASKS_PATH)
             self._episodes = self._load_v30_episodes()
         else:
             self.tasks = [
@@ -101,6 +115,19 @@ class LeRobotDataset:
         if got != list(range(len(got))):
             raise DatasetError(f"{self.root}: episode indices must be 0..{len(got) - 1}, got {got[:10]}...")
         self._cache: tuple[Path, pa.Table] | None = None
+        if check not in ("cheap", "full", "none"):
+            raise DatasetError(f"check must be 'cheap', 'full' or 'none', got {check!r}")
+        if check != "none":
+            problems = check_files(self, full=check == "full")
+            if problems:
+                more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
+                raise DatasetError(f"{self.root}: {problems[0]}{more}; run 'raea data verify {self.root}'")
+
+    def _no_episodes_yet(self) -> bool:
+        """A v3.0 dataset a writer created but added no episode to: no episode metadata, total 0."""
+        return self.info.get("total_episodes") == 0 and not any(
+            (self.root / fmt.EPISODES_DIR).glob("*/*.parquet")
+        )
 
     def _load_v30_episodes(self) -> list[dict[str, Any]]:
         files = sorted((self.root / fmt.EPISODES_DIR).glob("*/*.parquet"))
@@ -151,6 +178,10 @@ class LeRobotDataset:
         if not isinstance(i, int | np.integer) or not -n <= i < n:
             raise IndexError(f"{self.root}: episode index {i!r} out of range 0..{n - 1}")
         return self._episodes[int(i) % n]
+
+    def episode_key(self, i: int) -> str:
+        """Episode ``i``'s identity across datasets: the hash of its files' content."""
+        return episode_key(self, i)
 
     def episode_meta(self, i: int) -> dict[str, Any]:
         """Cheap per-episode facts (no frames): index, length, task, episode_id, seed, instructions,

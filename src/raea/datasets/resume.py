@@ -10,8 +10,6 @@ writer then rewrites ``meta/info.json`` from what :func:`load_committed` read.
 
 from __future__ import annotations
 
-import fcntl
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,11 +17,12 @@ from typing import Any
 
 import pyarrow as pa
 
-from raea.atomic import remove_temp_files
+from raea.atomic import acquire_lock, remove_temp_files
 from raea.datasets import format as fmt
 from raea.datasets import stats as st
 from raea.datasets.format import DatasetError
-from raea.datasets.layout import diff
+from raea.errors import differences
+from raea.integrity import Stamps, check_file
 
 LOCK_NAME = ".raea-writer.lock"
 """The file in the dataset folder a writer holds an exclusive ``flock`` on while it is open."""
@@ -35,20 +34,7 @@ def lock_folder(root: Path) -> int:
     Raises:
         DatasetError: another writer (in this or another process) holds the lock.
     """
-    root.mkdir(parents=True, exist_ok=True)
-    fd = os.open(root / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError as e:
-        os.close(fd)
-        raise DatasetError(f"{root}: another LeRobotWriter has this dataset open") from e
-    return fd
-
-
-def unlock_folder(fd: int) -> None:
-    """Releases a lock taken by :func:`lock_folder` and closes its descriptor."""
-    fcntl.flock(fd, fcntl.LOCK_UN)
-    os.close(fd)
+    return acquire_lock(root, LOCK_NAME, "another LeRobotWriter", DatasetError)
 
 
 def holds_dataset(root: Path) -> bool:
@@ -94,8 +80,8 @@ def check_same_dataset(
             f"write (no {fmt.RAEA_PATH}); refusing to append to it"
         )
     on_disk = fmt.read_json(root / fmt.RAEA_PATH)
-    problems = diff(info.get("features", {}), features, "features")
-    problems += diff(on_disk, raea, "meta/raea.json")
+    problems = differences(info.get("features", {}), features, "features")
+    problems += differences(on_disk, raea, "meta/raea.json")
     if info.get("codebase_version") != fmt.V30:
         problems.append(f"codebase_version: {info.get('codebase_version')!r} on disk, {fmt.V30!r} requested")
     if info.get("fps") != fps:
@@ -119,6 +105,7 @@ class Committed:
         n_frames: total frames of the committed episodes.
         last_meta: the last ``meta/episodes`` file cast to the writer's schema (empty if none).
         tasks: the tasks in ``meta/tasks.parquet`` (may end with tasks no committed episode uses).
+        files: ``(relative path, sha256, size)`` of every committed episode's files.
     """
 
     ids: dict[str, int]
@@ -126,6 +113,7 @@ class Committed:
     n_frames: int
     last_meta: pa.Table
     tasks: list[str]
+    files: list[tuple[str, str, int]]
 
 
 def load_committed(root: Path, schema: pa.Schema) -> Committed:
@@ -137,6 +125,7 @@ def load_committed(root: Path, schema: pa.Schema) -> Committed:
     """
     ids: dict[str, int] = {}
     ep_stats: list[dict[str, st.Stats]] = []
+    stored: list[tuple[str, str, int]] = []
     n_frames = 0
     files = sorted((root / fmt.EPISODES_DIR).glob("*/*.parquet"))
     tables = [fmt.read_parquet(p) for p in files]
@@ -148,6 +137,14 @@ def load_committed(root: Path, schema: pa.Schema) -> Committed:
             ids[row["raea/episode_id"]] = want
             ep_stats.append(st.from_columns(row))
             n_frames += int(row["length"])
+            stored += list(
+                zip(
+                    row.get("raea/files") or [],
+                    row.get("raea/sha256") or [],
+                    row.get("raea/sizes") or [],
+                    strict=True,
+                )
+            )
     last_meta = schema.empty_table()
     if tables:
         try:
@@ -156,7 +153,26 @@ def load_committed(root: Path, schema: pa.Schema) -> Committed:
             raise DatasetError(f"{files[-1]}: episode metadata does not match this writer: {e}") from e
     tasks_path = root / fmt.TASKS_PATH
     tasks = fmt.read_tasks(tasks_path) if tasks_path.exists() else []
-    return Committed(ids, ep_stats, n_frames, last_meta, tasks)
+    return Committed(ids, ep_stats, n_frames, last_meta, tasks, stored)
+
+
+def check_committed(root: Path, committed: Committed, stamps: Stamps) -> None:
+    """Refuses to append to a dataset whose committed files changed or are corrupt (checked cheaply).
+
+    Raises:
+        DatasetError: naming the first bad file; its episode and everything after it must be collected again.
+    """
+    problems = [
+        p
+        for rel, sha, size in committed.files
+        if (p := check_file(root / rel, sha, size=size, stamps=stamps))
+    ]
+    stamps.save()
+    if problems:
+        raise DatasetError(
+            f"{root}: a committed episode is corrupt ({problems[0]}); nothing was appended. Check it with "
+            f"'raea data verify {root}', and collect into a new folder"
+        )
 
 
 def repair(root: Path, n_episodes: int, tasks: list[str]) -> list[str]:

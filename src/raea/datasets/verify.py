@@ -16,6 +16,7 @@ import pyarrow.compute as pc
 from tqdm import tqdm
 
 from raea.datasets import format as fmt
+from raea.datasets.checksums import check_files
 from raea.datasets.format import DatasetError
 from raea.datasets.reader import LeRobotDataset
 from raea.schema import MAX_DIM, EmbodimentSpec
@@ -40,17 +41,25 @@ def summary(ds: Any) -> dict[str, Any]:
 
 
 def verify_dataset(root: str | Path, progress: bool = True) -> list[str]:
-    """Checks every file of the dataset at ``root``; returns the problems found (empty: all good)."""
+    """Checks every file of the dataset at ``root``; returns the problems found (empty: all good).
+
+    Raises:
+        DatasetError: ``root`` is not a folder holding a dataset at all (nothing to verify).
+    """
+    from raea.datasets.reader import is_lerobot
+
     root = Path(root)
+    if not root.is_dir() or not is_lerobot(root):
+        raise DatasetError(f"{root}: holds no dataset (no {fmt.INFO_PATH}); nothing to verify")
     try:
-        ds = LeRobotDataset(root)
+        ds = LeRobotDataset(root, check="none")
         try:
             _ = ds.embodiment
         except DatasetError:  # > 9 dims without a map: not a file problem; check the files anyway
-            ds = LeRobotDataset(root, embodiment=_keep_first_slots(ds))
+            ds = LeRobotDataset(root, embodiment=_keep_first_slots(ds), check="none")
     except DatasetError as e:
         return [str(e)]
-    problems = _check_totals(ds)
+    problems = _check_totals(ds) + check_files(ds, full=True, progress=progress)
     referenced: set[Path] = set()
     start = 0
     for i in tqdm(range(len(ds)), desc="verify", unit="episode", disable=not progress):

@@ -1,24 +1,9 @@
 """Camera streams as mp4: lossless encoding and frame-accurate decoding with PyAV (paper §3.2, observations o).
 
-Codec choice, measured on the 2-core CPU container with real Meta-World renders (corner and topview
-cameras, 128x128, 97-frame episodes of drawer-open-v3 and assembly-v3; CPU time per camera stream;
-``benchmarks/bench_store.py --codecs --from-dataset DIR``):
-
-=========================================  ===========  ===========  ==========  ====================
-codec / pix_fmt / options                   encode CPU   decode CPU   size        max |error| (0..255)
-=========================================  ===========  ===========  ==========  ====================
-libx264rgb rgb24 qp=0 preset=ultrafast      22-42 ms     24-39 ms     307-573 kB  0 (lossless)
-libx264rgb rgb24 qp=0 preset=medium g=16    84-98 ms     35-59 ms     319-523 kB  0 (lossless)
-libx264 yuv444p qp=0 preset=medium g=16     86-116 ms    42-61 ms     217-347 kB  2 (RGB->YUV rounding)
-libsvtav1 yuv420p crf=30 (LeRobot default)  78-93 ms     32-36 ms     39-47 kB    185-255 on edges
-=========================================  ===========  ===========  ==========  ====================
-
-We store **H.264 in its RGB form (High 4:4:4 Predictive, decoded as ``gbrp``) via ``libx264rgb`` with
-qp=0, preset ultrafast**: the only candidate whose round trip is bit-exact in RGB, and the cheapest to
-encode (collection runs at about one episode per second); slower presets barely shrink real renders
-(they do shrink flat synthetic frames). It is a standard H.264 stream, so FFmpeg-based readers (LeRobot's
-PyAV, torchvision and torchcodec backends) should decode it; only PyAV is tested here. The cost is
-size: 7-15x an AV1 file, 3-6 kB per 128x128 frame.
+Frames are stored as **H.264 in its RGB form** (``libx264rgb``, qp 0, preset ultrafast): the only codec
+measured whose round trip is bit-exact in RGB, and the cheapest to encode; it costs 7-15x the size of an
+AV1 file (BENCHMARKS.md, "Episode store", has the codec table). It is a standard H.264 stream that
+FFmpeg-based readers decode; only PyAV is tested here.
 
 Decoding is frame accurate: a seek lands on the keyframe at or before the first wanted timestamp and
 decoding runs forward, so several episodes may share one file (LeRobot v3.0 ``from_timestamp``).

@@ -33,7 +33,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from raea.atomic import fsync_file, publish, remove_temp_files, temp_path
+from raea.atomic import fsync_file, publish, release_lock, remove_temp_files, temp_path
 from raea.datasets import format as fmt
 from raea.datasets import resume
 from raea.datasets import stats as st
@@ -42,6 +42,7 @@ from raea.datasets.checks import DatasetSpec, check_fits
 from raea.datasets.format import DatasetError
 from raea.datasets.layout import EPISODES_PER_META_FILE, build_features, data_table, meta_schema
 from raea.datasets.video import encode_video
+from raea.integrity import Stamps, sha256_file
 from raea.schema import EmbodimentSpec, Episode, SchemaError
 
 
@@ -126,6 +127,7 @@ class LeRobotWriter:
         self._closed = False
         self._warned: set[str] = set()
         self._lock_fd = resume.lock_folder(self.root)
+        self._stamps = Stamps(self.root)
         try:
             if resume.holds_dataset(self.root):
                 self._resume()
@@ -187,11 +189,15 @@ class LeRobotWriter:
         staged: list[tuple[Path, Path]] = []
         try:
             row, ep_stats = self._write_payload(episode, index, task_index, staged)
+            row.update(self._checksums(staged))
             meta, meta_file = self._stage_meta(row)
             for tmp, _ in [*staged, meta_file]:
                 fsync_file(tmp)
             publish(staged)  # the episode's files appear together, just before ...
             self._commit_meta(*meta_file)  # ... the commit point
+            for (_, final), sha in zip(staged, row["raea/sha256"], strict=True):
+                self._stamps.record(final, sha)
+            self._stamps.save()
         finally:
             for tmp, _ in staged:
                 tmp.unlink(missing_ok=True)
@@ -229,7 +235,7 @@ class LeRobotWriter:
     # ---------------------------------------------------------------------------------- open / resume
     def _unlock(self) -> None:
         if self._lock_fd >= 0:
-            resume.unlock_folder(self._lock_fd)
+            release_lock(self._lock_fd)
             self._lock_fd = -1
 
     def _create(self) -> None:
@@ -241,6 +247,7 @@ class LeRobotWriter:
         """Checks the folder holds this dataset, loads what is committed and repairs the leftovers."""
         resume.check_same_dataset(self.root, self.features, self._raea, self.fps, self._info["robot_type"])
         committed = resume.load_committed(self.root, self._schema)
+        resume.check_committed(self.root, committed, self._stamps)
         self._ids, self._ep_stats = committed.ids, committed.ep_stats
         self._n_frames, self._last_meta = committed.n_frames, committed.last_meta
         self._agg = st.aggregate(self._ep_stats)
@@ -278,9 +285,7 @@ class LeRobotWriter:
         chunk, file = fmt.chunk_file(index)
         start = self._n_frames
         table = data_table(ep, self.features, index, start, task_index)
-        pq.write_table(
-            table, stage(fmt.DATA_PATH.format(chunk_index=chunk, file_index=file)), compression="snappy"
-        )
+        pq.write_table(table, stage(fmt.DATA_PATH.format(chunk_index=chunk, file_index=file)), **fmt.PARQUET)
         ep_stats = {k: st.vector_stats(table.column(k).to_numpy()) for k in fmt.DEFAULT_FEATURES}
         for key in (fmt.ACTION, fmt.STATE, fmt.ENV_STATE):
             if key in self.features:
@@ -312,6 +317,14 @@ class LeRobotWriter:
             row.update({f"stats/{feature}/{name}": np.asarray(v).tolist() for name, v in stats.items()})
         return {**row, **_raea_columns(ep, audio)}, ep_stats
 
+    def _checksums(self, staged: list[tuple[Path, Path]]) -> dict[str, list]:
+        """The ``raea/files``, ``raea/sha256`` and ``raea/sizes`` columns of an episode's staged files."""
+        return {
+            "raea/files": [str(final.relative_to(self.root)) for _, final in staged],
+            "raea/sha256": [sha256_file(tmp) for tmp, _ in staged],
+            "raea/sizes": [tmp.stat().st_size for tmp, _ in staged],
+        }
+
     def _stage_meta(self, row: dict) -> tuple[pa.Table, tuple[Path, Path]]:
         """Writes the new version of the ``meta/episodes`` file ``row`` belongs to under a temp name.
 
@@ -324,7 +337,7 @@ class LeRobotWriter:
         table = pa.concat_tables([self._last_meta, new]) if index % EPISODES_PER_META_FILE else new
         final = self.root / fmt.EPISODES_PATH.format(chunk_index=m_chunk, file_index=m_file)
         tmp = temp_path(final)
-        pq.write_table(table, tmp, compression="snappy")
+        pq.write_table(table, tmp, **fmt.PARQUET)
         return table, (tmp, final)
 
     def _commit_meta(self, tmp: Path, final: Path) -> None:

@@ -11,7 +11,7 @@ Example:
 """
 
 from raea.encoders.audio import AudioConfig, AudioEncoder
-from raea.encoders.base import MODALITIES, Encoder, EncoderError, default_cache_dir, l2_normalize
+from raea.encoders.base import MODALITIES, Encoder, EncoderError, l2_normalize
 from raea.encoders.fusion import (
     MultiModalEncoder,
     encoders_for,
@@ -23,6 +23,7 @@ from raea.encoders.image import ImageConfig, ImageEncoder
 from raea.encoders.pointcloud import PointCloudConfig, PointCloudEncoder
 from raea.encoders.text import TextConfig, TextEncoder
 from raea.encoders.video import VideoConfig, VideoEncoder
+from raea.integrity import default_cache_dir
 
 __all__ = [
     "MODALITIES",

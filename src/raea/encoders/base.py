@@ -7,9 +7,7 @@ weights, so cached features and memory banks can refuse vectors made by another 
 
 from __future__ import annotations
 
-import difflib
 import hashlib
-import os
 from collections.abc import Iterable
 from functools import lru_cache
 from pathlib import Path
@@ -17,7 +15,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from raea.errors import UserError
+from raea.errors import UserError, suggest
 
 MODALITIES: tuple[str, ...] = ("text", "audio", "image", "video", "pointcloud")
 """Every modality an encoder can serve."""
@@ -65,22 +63,8 @@ def check_modality(name: str, allowed: Iterable[str] = MODALITIES) -> str:
     """Returns ``name`` if it is an allowed modality, else raises with a close-match suggestion."""
     allowed = list(allowed)
     if name not in allowed:
-        raise EncoderError(f"unknown modality {name!r}{suggest(name, allowed)}; known: {allowed}")
+        raise EncoderError(f"unknown modality {name!r}.{suggest(name, allowed)} Known: {allowed}")
     return name
-
-
-def suggest(name: str, choices: Iterable[str]) -> str:
-    """A ``" (did you mean 'x'?)"`` hint for an unknown ``name``, or ``""`` when nothing is close."""
-    close = difflib.get_close_matches(str(name), list(choices), n=1)
-    return f" (did you mean {close[0]!r}?)" if close else ""
-
-
-def default_cache_dir(cache_dir: Path | str | None = None) -> Path:
-    """The encoder cache folder: ``cache_dir``, else ``$RAEA_CACHE``, else ``~/.cache/raea``."""
-    if cache_dir is not None:
-        return Path(cache_dir)
-    env = os.environ.get("RAEA_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "raea"
 
 
 @lru_cache(maxsize=64)

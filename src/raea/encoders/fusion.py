@@ -27,7 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from raea.encoders.base import Encoder, EncoderError, check_modality, l2_normalize, suggest
+from raea.encoders.base import Encoder, EncoderError, check_modality, l2_normalize
+from raea.errors import suggest
 
 FUSION_VERSION = "mean-of-l2-projections/v1"
 DEFAULT_SPACE: dict[str, str] = {
@@ -106,7 +107,7 @@ class MultiModalEncoder:
     def _encoder(self, modality: str) -> Encoder:
         if modality not in self.encoders:
             raise EncoderError(
-                f"modality {modality!r} has no encoder here{suggest(modality, self.encoders)}; "
+                f"modality {modality!r} has no encoder here.{suggest(modality, self.encoders)} "
                 f"loaded: {self.modalities}"
             )
         return self.encoders[modality]

@@ -21,12 +21,12 @@ from raea.encoders.base import (
     TORCH_THREADS,
     EncoderError,
     batches,
-    default_cache_dir,
     file_sha256,
     l2_normalize,
     set_torch_threads,
-    suggest,
 )
+from raea.errors import suggest
+from raea.integrity import default_cache_dir
 
 MODEL_NAME = "efficientnet-lite0"
 FEATURE_DIM = 1280
@@ -68,7 +68,7 @@ class ImageConfig:
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
             raise EncoderError(
-                f"unknown image backend {self.backend!r}{suggest(self.backend, BACKENDS)}; use one of {BACKENDS}"
+                f"unknown image backend {self.backend!r}.{suggest(self.backend, BACKENDS)} Use one of {BACKENDS}"
             )
         if self.resize is not None and (len(self.resize) != 2 or min(self.resize) < MIN_SIDE):
             raise EncoderError(f"resize must be (height, width) with both >= {MIN_SIDE}, got {self.resize!r}")

@@ -23,8 +23,8 @@ from raea.encoders.base import (
     file_sha256,
     l2_normalize,
     set_torch_threads,
-    suggest,
 )
+from raea.errors import suggest
 
 MODEL_NAME = "all-minilm-l6-v2"
 TEXT_DIM = 384
@@ -32,7 +32,7 @@ MAX_TOKENS = 256
 """all-MiniLM-L6-v2's ``max_seq_length`` (longer instructions are truncated, as sentence-transformers does)."""
 BACKENDS = ("int8", "fp32")
 DEFAULT_BACKEND = "int8"
-"""Chosen by measurement (bench_encoders.py, 2-core CPU container): cos >= 0.99 vs fp32, ~2-3x faster."""
+"""Cosine >= 0.999 to fp32 and ~4x faster (BENCHMARKS.md, "Encoders")."""
 
 
 def minilm_dir() -> Path:
@@ -71,7 +71,7 @@ class TextConfig:
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
             raise EncoderError(
-                f"unknown text backend {self.backend!r}{suggest(self.backend, BACKENDS)}; use one of {BACKENDS}"
+                f"unknown text backend {self.backend!r}.{suggest(self.backend, BACKENDS)} Use one of {BACKENDS}"
             )
         if self.batch_size < 1 or self.threads < 1:
             raise EncoderError(

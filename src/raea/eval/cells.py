@@ -33,7 +33,7 @@ class CellKey:
 
     Attributes:
         suite: benchmark suite, e.g. ``"metaworld"``.
-        task: evaluated task, e.g. ``"drawer-open-v3"``.
+        task: evaluated task.
         demos: number of target demonstrations the policy was trained on (``None`` if not applicable).
         train_seed: the policy's training seed.
         method: method label, e.g. ``"raea"``, ``"mlp"``, ``"vinn"``, ``"expert"``.

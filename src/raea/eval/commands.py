@@ -2,7 +2,7 @@
 
 Example::
 
-    raea eval metaworld --policy RUN --tasks drawer-open-v3 --rollouts 2 --seeds 0
+    raea eval metaworld --policy RUN --tasks TASK --rollouts 2 --seeds 0
 
 Each ``--policy`` RUN is evaluated on every task; finished cells land in ``--out`` and are reused when the
 command is run again with the same parameters. Per task and overall, it prints the pooled success rate
@@ -19,6 +19,7 @@ from typing import Annotated
 
 import tyro
 
+from raea.device import resolve_device
 from raea.errors import UserError
 from raea.eval.cells import CellResult
 from raea.eval.stats import Comparison, compare, format_comparison, format_table, summarise
@@ -70,6 +71,7 @@ class EvalCmd:
         videos: rollouts per cell saved as mp4.
         workers: processes running rollouts, shared by every policy (each worker loads a policy once).
         max_steps: step limit per rollout (default: the suite's).
+        device: where the policies run: cpu (default), cuda, cuda:N or auto.
         progress: show progress bars.
     """
 
@@ -82,6 +84,7 @@ class EvalCmd:
     videos: int = 2
     workers: int = 2
     max_steps: int | None = None
+    device: str = "cpu"
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -92,7 +95,7 @@ class EvalCmd:
             if not Path(run).is_dir():
                 what = "is a file, not a run folder" if Path(run).exists() else "does not exist"
                 raise UserError(f"--policy {run!r} {what}")
-        spec.resolve_tasks(self.tasks or spec.eval_tasks)
+        spec.resolve_tasks(spec.eval_tasks if self.tasks is None else self.tasks)
         if not 1 <= self.rollouts <= SEED_STRIDE:
             raise UserError(f"--rollouts must be in 1..{SEED_STRIDE}, got {self.rollouts}")
         if self.max_steps is not None and not 1 <= self.max_steps <= spec.max_steps:
@@ -113,7 +116,7 @@ def run_eval(cfg: EvalCmd) -> int:
     from raea.eval.rollout import evaluate_runs
 
     spec = get_suite(cfg.suite)
-    tasks = spec.resolve_tasks(cfg.tasks or spec.eval_tasks)
+    tasks = spec.resolve_tasks(spec.eval_tasks if cfg.tasks is None else cfg.tasks)
     result = evaluate_runs(  # every policy in one process pool
         [(run_dir, tasks) for run_dir in cfg.policy],
         out=cfg.out,
@@ -124,6 +127,7 @@ def run_eval(cfg: EvalCmd) -> int:
         workers=cfg.workers,
         max_steps=cfg.max_steps,
         progress=cfg.progress,
+        device=resolve_device(cfg.device),
     )
     print(
         f"[eval] {len(cfg.policy)} policies: {result.executed_rollouts} rollouts run, "

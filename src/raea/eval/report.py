@@ -184,6 +184,45 @@ def _progress(progress: Mapping[str, Sequence[str]] | None) -> list[str]:
     ]
 
 
+def _ablation(
+    name: str,
+    methods: Sequence[str],
+    n: int,
+    cells: Sequence[Any],
+    rows: Sequence[Summary],
+    main_methods: Sequence[str],
+    tasks: Sequence[str],
+    spec: Any,
+    out: Path,
+    notes: Mapping[str, str],
+) -> tuple[list[str], list[Comparison]]:
+    """One ablation's report section (table, chart, legend, comparisons) and its comparisons."""
+    present = {r.method for r in rows if r.demos == n} & set(methods)
+    variants = present - set(main_methods)
+    if not variants:  # an ablation table needs an ablation method, not just main ones
+        return [], []
+    # the main methods' rows over the training seeds the variants have, so a partial run's table compares
+    # like with like (as the comparisons below do)
+    seeds = {c.key.train_seed for c in cells if c.key.method in variants and c.key.demos == n}
+    same_seeds = summarise(c.outcome() for c in cells if c.key.train_seed in seeds)
+    seed_note = f"seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, sorted(seeds)))}"
+    md = [f"## Ablation: {_ABLATION_TITLES.get(name, name)}, {n} demos", "", f"Training {seed_note}.", ""]
+    md += [_table(same_seeds, methods, tasks, n), ""]
+    fig = out / f"ablation_{name}_{n}demos.png"
+    title = f"Ablation: {name}, {n} demos, {seed_note}"
+    if _bar_chart(same_seeds, methods, tasks, n, fig, title, spec.short_name):
+        md += [f"![Ablation: {name}]({fig.name})", ""]
+    legend = [f"- `{m}`: {notes[m]}" for m in methods if m in present and m in notes]
+    md += [*legend, ""] if legend else []
+    by_start = {c.cell_id: c.by_start() for c in cells}
+    found = (compare(by_start, m, ref, n) for m in methods if m in variants for ref in _references(m))
+    done = [c for c in found if c is not None]
+    if done:
+        md += ["Each variant against its references, on the cells both have:", ""]
+        md += [f"- {format_comparison(c)}" for c in done] + [""]
+    return md, done
+
+
 def write_report(
     cells: Sequence[Any],
     preset: Any,
@@ -234,54 +273,11 @@ def write_report(
     if demos_list:
         n = min(demos_list)  # the ablations run at the smallest demo count
         for name, methods in ablations.items():
-            present = {r.method for r in rows if r.demos == n} & set(methods)
-            if present - set(main_methods):  # an ablation table needs an ablation method, not just main ones
-                # the main methods' rows over the training seeds the variants have, so a partial run's
-                # table compares like with like (as the comparisons below do)
-                seeds = {
-                    c.key.train_seed
-                    for c in cells
-                    if c.key.method in present - set(main_methods) and c.key.demos == n
-                }
-                same_seeds = summarise(o for o in outcomes if o.train_seed in seeds)
-                seed_note = f"seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, sorted(seeds)))}"
-                md += [
-                    f"## Ablation: {_ABLATION_TITLES.get(name, name)}, {n} demos",
-                    "",
-                    f"Training {seed_note}.",
-                    "",
-                    _table(same_seeds, methods, tasks, n),
-                    "",
-                ]
-                fig = out / f"ablation_{name}_{n}demos.png"
-                if _bar_chart(
-                    same_seeds,
-                    methods,
-                    tasks,
-                    n,
-                    fig,
-                    f"Ablation: {name}, {n} demos, {seed_note}",
-                    spec.short_name,
-                ):
-                    md += [f"![Ablation: {name}]({fig.name})", ""]
-                legend = [
-                    f"- `{m}`: {(notes or {})[m]}" for m in methods if m in present and m in (notes or {})
-                ]
-                md += [*legend, ""] if legend else []
-                found = (
-                    compare(by_start, m, ref, n)
-                    for m in methods
-                    if m in present and m not in main_methods
-                    for ref in _references(m)
-                )
-                done = [c for c in found if c is not None]
-                ablation_comparisons += done
-                vs = [f"- {format_comparison(c)}" for c in done]
-                md += (
-                    ["Each variant against its references, on the cells both have:", "", *vs, ""]
-                    if vs
-                    else []
-                )
+            section, found = _ablation(
+                name, methods, n, cells, rows, main_methods, tasks, spec, out, notes or {}
+            )
+            md += section
+            ablation_comparisons += found
     md += _multiplicity(ablation_comparisons)
     vids = _videos(cells, work, out)
     if vids:

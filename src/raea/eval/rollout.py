@@ -5,230 +5,37 @@ in Meta-World); a rollout stops at its first success. Evaluation seeds are ``eva
 * SEED_STRIDE + rollout_index`` (:meth:`raea.sim.base.SuiteSpec.eval_env_seed`): never below the suite's
 ``eval_seed_base``, so they are disjoint from every demonstration seed. Environments, instructions and
 seeds come from the suite's :class:`~raea.sim.base.SuiteSpec`; nothing here knows a simulator.
-Rollouts of one or many policy runs (:func:`evaluate_runs`) run in one process pool whose workers load each
-policy lazily and keep the most recent ones; each finished cell is written to disk atomically, and cells
-already on disk with the same parameters are skipped (resume). Cameras are rendered only for the steps
-whose observation the policy reads (``needs_observation``, e.g. once per action chunk) or when a video is
-recorded; the results are the same as rendering every step. For choosing settings, :func:`rollout_from_seeds`
-rolls a run out from validation starts (:func:`validation_seeds`, below the evaluation seeds) and writes nothing.
+Rollouts of one or many policy runs (:func:`evaluate_runs`) run in one process pool
+(:mod:`raea.eval.pool`); each finished cell is written to disk atomically, and cells already on disk with
+the same parameters are skipped (resume). For choosing settings, :func:`rollout_from_seeds` rolls a run
+out from validation starts (:func:`validation_seeds`, below the evaluation seeds) and writes nothing.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
-import os
 import sys
-import time
-from collections import OrderedDict, defaultdict
-from collections.abc import Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-from tqdm import tqdm
-
 from raea.errors import UserError
 from raea.eval.cells import CellKey, CellParams, CellResult, RolloutRecord, load_cell, save_cell
 from raea.eval.leakage import check_leakage
-from raea.eval.video import tile_cameras, write_mp4
-from raea.run import Policy, RunConfig, load_policy, needs_observation, policy_checksum, read_run_config
+from raea.eval.pool import RENDER_MODES, RolloutJob, execute, run_episode
+from raea.run import RunConfig, check_run, policy_checksum, read_run_config
 from raea.sim.base import SuiteSpec, get_suite
 
-RENDER_MODES = ("lazy", "every")
-"""``"lazy"``: render only the observations the policy reads (or records); ``"every"``: after every step."""
-
-POLICIES_PER_WORKER = 2
-"""Loaded policies a worker keeps (the most recently used); jobs arrive grouped by run."""
-
-ENVS_PER_WORKER = 8
-"""Environments a worker keeps, one per (task, cameras, image size); the least recently used is closed."""
-
-
-@dataclass(frozen=True)
-class RolloutOutcome:
-    """Outcome of one rollout: success flag, steps taken, wall time and (if recorded) tiled frames."""
-
-    success: bool
-    steps: int
-    seconds: float
-    frames: list[np.ndarray] | None
-
-
-def run_episode(
-    policy: Policy,
-    env: Any,
-    task: str,
-    env_seed: int,
-    instruction: str,
-    max_steps: int,
-    video_cameras: Sequence[str] | None = None,
-    lazy_render: bool = True,
-) -> RolloutOutcome:
-    """Rolls ``policy`` out once in ``env`` (a :class:`raea.sim.base.Env`) until first success or ``max_steps``.
-
-    With ``lazy_render`` (and no video), the env renders the reset observation, and after each action
-    renders the next observation only if the policy will read it (:func:`~raea.eval.policies.needs_observation`);
-    the other observations carry no images. Physics, actions and outcome are the same as rendering every
-    step. An env whose rendering is off on entry stays off; the env's render state is restored on exit.
-
-    Args:
-        policy: the policy; reset before the first step.
-        env: the environment, already built for ``task``.
-        task: task name, passed to the policy as ``observation["task"]``.
-        env_seed: seed for ``env.reset``.
-        instruction: passed to the policy as ``observation["instruction"]``.
-        max_steps: step limit.
-        video_cameras: if given, the frames of these cameras are tiled and returned.
-        lazy_render: skip rendering the observations the policy does not read.
-    """
-    start = time.perf_counter()
-    policy.reset()
-    rendering = bool(getattr(env, "rendering", False))
-    lazy = lazy_render and rendering and not video_cameras and hasattr(env, "set_rendering")
-    frames: list[np.ndarray] | None = [] if video_cameras else None
-    success, steps = False, 0
-    obs = env.reset(seed=env_seed)
-    try:
-        for t in range(max_steps):
-            if frames is not None and video_cameras:
-                frames.append(tile_cameras(obs["images"], video_cameras))
-            action = np.asarray(
-                policy.select_action({**obs, "instruction": instruction, "task": task}), np.float32
-            )
-            if lazy:
-                env.set_rendering(t + 1 < max_steps and needs_observation(policy))
-            obs, _reward, success, _info = env.step(action)
-            steps = t + 1
-            if success:
-                break
-    finally:
-        if lazy:
-            env.set_rendering(rendering)
-    if frames is not None and video_cameras:
-        frames.append(tile_cameras(obs["images"], video_cameras))
-    return RolloutOutcome(bool(success), steps, time.perf_counter() - start, frames)
-
-
-@dataclass(frozen=True)
-class RolloutJob:
-    """One rollout to run: which policy run and cell it belongs to, its seeds, instruction and video path.
-
-    ``cameras``, ``image_size`` and ``pointcloud_points`` come from the run's config (what the policy sees).
-    """
-
-    suite: str
-    run_dir: str
-    cameras: tuple[str, ...]
-    image_size: int
-    pointcloud_points: int | None
-    cell: CellKey
-    seed_index: int
-    rollout_index: int
-    env_seed: int
-    instruction: str
-    video_path: str | None
-    video_rel: str | None
-
-
-class _Worker:
-    """Per-process state: the most recent policies (loaded on first use) and environments, both bounded."""
-
-    def __init__(self, max_steps: int, lazy_render: bool = True) -> None:
-        self.max_steps, self.lazy_render = max_steps, lazy_render
-        self.policies: OrderedDict[str, Policy] = OrderedDict()
-        self.envs: OrderedDict[tuple[str, str, tuple[str, ...], int, int | None], Any] = OrderedDict()
-
-    def policy(self, run_dir: str) -> Policy:
-        if run_dir in self.policies:
-            self.policies.move_to_end(run_dir)
-            return self.policies[run_dir]
-        while len(self.policies) >= POLICIES_PER_WORKER:
-            self.policies.popitem(last=False)  # drop before loading: at most POLICIES_PER_WORKER in memory
-        policy = self.policies[run_dir] = load_policy(run_dir)
-        return policy
-
-    def env(
-        self, spec: SuiteSpec, task: str, cameras: tuple[str, ...], image_size: int, points: int | None = None
-    ) -> Any:
-        key = (spec.name, task, cameras, image_size, points)
-        if key in self.envs:
-            self.envs.move_to_end(key)
-            return self.envs[key]
-        while len(self.envs) >= ENVS_PER_WORKER:
-            self.envs.popitem(last=False)[1].close()
-        cloud = points is not None and bool(cameras)
-        env = self.envs[key] = spec.make_env(
-            task,
-            cameras=cameras or spec.default_cameras[:1],
-            size=image_size,
-            render=bool(cameras),
-            pointcloud=cloud,
-            pointcloud_points=points if cloud and points is not None else 1024,
-        )
-        return env
-
-    def run(self, job: RolloutJob) -> RolloutRecord:
-        spec = get_suite(job.suite)
-        record = job.video_path is not None
-        cams = job.cameras or (
-            spec.default_cameras[:1] if record else ()
-        )  # a policy that sees none: film one
-        policy = self.policy(job.run_dir)
-        env = self.env(
-            spec, job.cell.task, cams, job.image_size, job.pointcloud_points if job.cameras else None
-        )
-        ep = run_episode(
-            policy,
-            env,
-            job.cell.task,
-            job.env_seed,
-            job.instruction,
-            self.max_steps,
-            cams if record else None,
-            lazy_render=self.lazy_render,
-        )
-        if record and ep.frames:
-            assert job.video_path is not None
-            write_mp4(ep.frames, job.video_path, fps=30.0)
-        return RolloutRecord(
-            job.seed_index,
-            job.rollout_index,
-            job.env_seed,
-            ep.success,
-            ep.steps,
-            job.instruction,
-            ep.seconds,
-            job.video_rel if record else None,
-        )
-
-    def close(self) -> None:
-        for env in self.envs.values():
-            env.close()
-        self.envs.clear()
-        self.policies.clear()
-
-
-_WORKER: _Worker | None = None
-
-
-def _init_worker(max_steps: int, lazy_render: bool) -> None:
-    """Pool initializer: one thread per worker (the pool already fills the cores); policies load lazily."""
-    global _WORKER
-    os.environ["OMP_NUM_THREADS"] = "1"
-    _WORKER = _Worker(max_steps, lazy_render)
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
-
-
-def _run_job(job: RolloutJob) -> RolloutRecord:
-    assert _WORKER is not None, "worker not initialised"
-    record = _WORKER.run(job)
-    if "torch" in sys.modules:  # a policy load may import torch after the initializer ran
-        sys.modules["torch"].set_num_threads(1)
-    return record
+__all__ = [
+    "EvalRun",
+    "evaluate_policy",
+    "evaluate_runs",
+    "rollout_from_seeds",
+    "run_episode",
+    "validation_seeds",
+]
 
 
 @dataclass(frozen=True)
@@ -278,40 +85,6 @@ def _jobs_for(run: _RunPlan, key: CellKey, out: Path, videos: int) -> list[Rollo
     return jobs
 
 
-def _execute(
-    jobs: list[RolloutJob], max_steps: int, lazy_render: bool, workers: int, progress: bool
-) -> Iterator[tuple[RolloutJob, RolloutRecord]]:
-    """Yields (job, record) as rollouts finish; in-process for one worker, else one spawn process pool.
-
-    Jobs are submitted in order (grouped by run), so a worker rarely has to load a policy again.
-    """
-    bar = tqdm(total=len(jobs), desc="rollouts", unit="ep", disable=not progress, file=sys.stderr)
-    if workers == 1:
-        worker = _Worker(max_steps, lazy_render)
-        try:
-            for job in jobs:
-                yield job, worker.run(job)
-                bar.update()
-        finally:
-            worker.close()
-            bar.close()
-        return
-    pool = ProcessPoolExecutor(
-        workers,
-        mp_context=mp.get_context("spawn"),
-        initializer=_init_worker,
-        initargs=(max_steps, lazy_render),
-    )
-    try:
-        futures: dict[Future, RolloutJob] = {pool.submit(_run_job, j): j for j in jobs}
-        for fut in as_completed(futures):
-            yield futures[fut], fut.result()
-            bar.update()
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-        bar.close()
-
-
 def _plan_run(
     spec: SuiteSpec,
     run_dir: str | Path,
@@ -322,6 +95,7 @@ def _plan_run(
 ) -> _RunPlan:
     """Reads a run's config, builds its cell parameters and runs the leakage guard for its tasks."""
     cfg = read_run_config(run_dir)
+    check_run(cfg)
     check_suite(cfg, spec)
     for task in tasks:
         spec.check_task(task)
@@ -361,6 +135,7 @@ def evaluate_runs(
     max_steps: int | None = None,
     progress: bool = True,
     render: str = "lazy",
+    device: str = "cpu",
 ) -> EvalRun:
     """Evaluates several policy runs, each on its tasks, in one process pool; one cell per (run, task).
 
@@ -381,6 +156,7 @@ def evaluate_runs(
         progress: show a tqdm bar.
         render: ``"lazy"`` renders only the observations a policy reads (same results, faster);
             ``"every"`` renders after every step (for measuring the difference).
+        device: where the policies run (``"cpu"``, ``"cuda"``).
 
     Returns:
         The cells in the order of ``runs``, then of each run's tasks.
@@ -402,25 +178,10 @@ def evaluate_runs(
     if not 1 <= max_steps <= spec.max_steps:
         raise UserError(f"max_steps must be in 1..{spec.max_steps} ({spec.title}'s limit), got {max_steps}")
     out = Path(out)
-    plans = [_plan_run(spec, run_dir, tasks, rollouts, seeds, max_steps) for run_dir, tasks in runs]
-    owner: dict[CellKey, _RunPlan] = {}
-    order: list[CellKey] = []
-    for plan in plans:
-        for task in plan.tasks:
-            key = CellKey(spec.name, task, plan.cfg.num_demos, plan.cfg.seed, plan.cfg.method)
-            if key in owner:
-                raise UserError(
-                    f"runs {owner[key].run_dir!r} and {plan.run_dir!r} both fill cell {key.task}/{key.stem} "
-                    "(same task, method, num_demos and seed); give them distinct 'method' or 'seed' labels"
-                    if owner[key].run_dir != plan.run_dir
-                    else f"run {plan.run_dir!r} lists task {task!r} twice"
-                )
-            owner[key] = plan
-            order.append(key)
+    owner = _cells([_plan_run(spec, run_dir, tasks, rollouts, seeds, max_steps) for run_dir, tasks in runs])
     done: dict[CellKey, CellResult] = {}
     jobs: list[RolloutJob] = []
-    for key in order:
-        plan = owner[key]
+    for key, plan in owner.items():
         stored, why = load_cell(out, key, plan.params)
         if stored is not None:
             done[key] = stored
@@ -431,8 +192,11 @@ def evaluate_runs(
     reused = len(done)
     pending: dict[CellKey, list[RolloutRecord]] = defaultdict(list)
     expected = rollouts * len(tuple(seeds))
-    lazy = render == "lazy"
-    finished = _execute(jobs, max_steps, lazy, min(workers, len(jobs)), progress) if jobs else iter(())
+    finished = (
+        execute(jobs, max_steps, render == "lazy", min(workers, len(jobs)), progress, device)
+        if jobs
+        else iter(())
+    )
     for job, rec in finished:
         pending[job.cell].append(rec)
         if len(pending[job.cell]) == expected:
@@ -442,7 +206,24 @@ def evaluate_runs(
             result = CellResult(job.cell, plan.params, recs, plan.run_dir, datetime.now(UTC).isoformat())
             save_cell(out, result)
             done[job.cell] = result
-    return EvalRun(tuple(done[k] for k in order), len(jobs), reused)
+    return EvalRun(tuple(done[k] for k in owner), len(jobs), reused)
+
+
+def _cells(plans: Sequence[_RunPlan]) -> dict[CellKey, _RunPlan]:
+    """Each (run, task) pair's cell, in order; two pairs that fill one cell are refused."""
+    owner: dict[CellKey, _RunPlan] = {}
+    for plan in plans:
+        for task in plan.tasks:
+            key = CellKey(plan.spec.name, task, plan.cfg.num_demos, plan.cfg.seed, plan.cfg.method)
+            if key in owner:
+                raise UserError(
+                    f"runs {owner[key].run_dir!r} and {plan.run_dir!r} both fill cell {key.task}/{key.stem} "
+                    "(same task, method, num_demos and seed); give them distinct 'method' or 'seed' labels"
+                    if owner[key].run_dir != plan.run_dir
+                    else f"run {plan.run_dir!r} lists task {task!r} twice"
+                )
+            owner[key] = plan
+    return owner
 
 
 def evaluate_policy(run_dir: str | Path, tasks: Sequence[str], **kwargs: Any) -> EvalRun:
@@ -519,5 +300,5 @@ def rollout_from_seeds(
         for i, s in enumerate(seeds)
     ]
     steps = spec.max_steps if max_steps is None else max_steps
-    done = {job.rollout_index: rec for job, rec in _execute(jobs, steps, True, workers, progress)}
+    done = {job.rollout_index: rec for job, rec in execute(jobs, steps, True, workers, progress)}
     return [done[i] for i in range(len(jobs))]

@@ -10,7 +10,8 @@
 from raea.policy.configuration_raea import RAEAConfig
 from raea.policy.modeling_raea import RAEAGenerator
 from raea.policy.normalize import Normalizer, Stats, compute_normalizer
-from raea.policy.policy import RAEAPolicy, load_generator, save_generator
+from raea.policy.persistence import load_generator, save_generator
+from raea.policy.policy import RAEAPolicy
 
 __all__ = [
     "Normalizer",

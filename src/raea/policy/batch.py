@@ -220,3 +220,13 @@ def gather_retrieved(
     for key in (RET_ACTIONS, RET_PROPRIO):
         out[key] = np.where(valid[..., None, None], out[key], 0.0).astype(np.float32)
     return out
+
+
+def resize_image(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """Resizes a uint8 ``(H, W, 3)`` image to ``hw`` with PIL bilinear, as training's images were
+    rendered at that size (a no-op at the same size)."""
+    if image.shape[:2] == hw:
+        return image
+    from PIL import Image
+
+    return np.asarray(Image.fromarray(image).resize((hw[1], hw[0]), Image.Resampling.BILINEAR), np.uint8)

@@ -5,9 +5,8 @@ One frozen dataclass, :class:`RAEAConfig`, holds every size and switch of the ge
 fusion (Eq. 1-4), the action head, and the baseline / ablation switches of paper Tables 2-3.
 Values are checked in ``__post_init__``; a bad value raises :class:`ValueError` naming it.
 
-The default size (d_model 64, one layer per stage) is chosen for 2-core CPUs: a training step at batch 32
-with k = 4, L = 16 took 164 ms vs 636 ms for d_model 128 with two layers per stage (one thread, busy
-2-core container; ``benchmarks/bench_train.py sizes``), so a 2000-step run fits in about 10 minutes.
+The default size (d_model 64, one layer per stage) keeps a 2000-step run on a 2-core CPU near 10 minutes
+(BENCHMARKS.md, "Training").
 """
 
 from __future__ import annotations

@@ -8,7 +8,6 @@ through unchanged.
 
 from __future__ import annotations
 
-import difflib
 import json
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -17,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from raea.atomic import write_json_atomic
+from raea.errors import UserError, suggest
 from raea.schema import MAX_DIM
 
 STD_FLOOR = 1e-2
@@ -114,10 +114,9 @@ class Normalizer:
         if kind not in KINDS:
             raise ValueError(f"kind must be one of {list(KINDS)}, got {kind!r}")
         if embodiment not in self.stats:
-            close = difflib.get_close_matches(embodiment, self.embodiments, n=1)
-            hint = f" Did you mean {close[0]!r}?" if close else ""
-            raise KeyError(
-                f"no normalisation stats for embodiment {embodiment!r}; stats exist for {self.embodiments}.{hint}"
+            raise UserError(
+                f"no normalisation stats for embodiment {embodiment!r}; stats exist for {self.embodiments}."
+                f"{suggest(embodiment, self.embodiments)}"
             )
         return self.stats[embodiment][kind]
 

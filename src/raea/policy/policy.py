@@ -25,62 +25,24 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import save_file
 from torch import Tensor
 
-from raea.atomic import atomic_path
 from raea.errors import UserError
-from raea.policy.batch import Sample, check_query_mode, collate, gather_retrieved, query_inputs, video_indices
+from raea.policy.batch import (
+    Sample,
+    check_query_mode,
+    collate,
+    gather_retrieved,
+    query_inputs,
+    resize_image,
+    video_indices,
+)
 from raea.policy.configuration_raea import RAEAConfig
 from raea.policy.modeling_raea import RAEAGenerator
 from raea.policy.normalize import Normalizer
-from raea.run import (
-    MODEL_NAME,
-    STATS_NAME,
-    RunConfig,
-    RunError,
-    load_state_dict_checked,
-    read_run_config,
-    write_run_config,
-)
+from raea.policy.persistence import bank_identity, load_generator, open_retriever, save_generator
+from raea.run import RunConfig, RunError, read_run_config
 from raea.schema import EmbodimentSpec
-
-
-def save_generator(
-    folder: str | Path, generator: RAEAGenerator, normalizer: Normalizer, run: RunConfig
-) -> None:
-    """Writes model.safetensors, stats.json, then config.json (``run`` + the generator config) atomically."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    with atomic_path(folder / MODEL_NAME) as tmp:
-        save_file({k: v.detach().cpu().contiguous() for k, v in generator.state_dict().items()}, str(tmp))
-    normalizer.save(folder / STATS_NAME)
-    write_run_config(folder, run.with_updates(policy_type="raea", generator=generator.config.to_dict()))
-
-
-def load_generator(run: RunConfig) -> tuple[RAEAGenerator, Normalizer]:
-    """Inverse of :func:`save_generator`: (generator in eval mode, normalizer) of a RAEA run.
-
-    Raises:
-        RunError: the run is not a RAEA run, or its weights or stats are missing, corrupt or do not fit.
-    """
-    folder = run.run_dir or Path(".")
-    if run.policy_type != "raea":
-        raise RunError(f"{run.path}: policy_type is {run.policy_type!r}, not 'raea'")
-    try:
-        config = RAEAConfig.from_dict(run.require("generator"))
-    except (TypeError, ValueError, UserError) as e:
-        raise RunError(f"{run.path}: the 'generator' config is invalid ({e})") from e
-    generator = RAEAGenerator(config)
-    load_state_dict_checked(generator, folder / MODEL_NAME)
-    stats = folder / STATS_NAME
-    if not stats.is_file():
-        raise RunError(f"RAEA run {str(folder)!r} has no {STATS_NAME}")
-    try:
-        normalizer = Normalizer.load(stats)
-    except (ValueError, KeyError, TypeError) as e:
-        raise RunError(f"{stats}: unreadable normalisation stats ({e})") from e
-    return generator.eval(), normalizer
 
 
 class RAEAPolicy:
@@ -355,7 +317,7 @@ class RAEAPolicy:
         mine = json.loads(json.dumps(encoder.identity()))
         if saved and mine != saved:
             raise RunError(f"{run.path}: the policy was trained with encoders {saved}, but got {mine}")
-        retriever = _open_retriever(run, bank, encoder) if generator.config.retrieval else None
+        retriever = open_retriever(run, bank, encoder) if generator.config.retrieval else None
         embodiment = run.embodiment
         if embodiment is None:
             raise RunError(f"{run.path}: lacks the field 'embodiment' that a 'raea' run needs")
@@ -373,50 +335,6 @@ class RAEAPolicy:
         )
 
 
-def bank_identity(bank: Any) -> dict:
-    """What identifies a bank: its root, encoder identity, fragment parameters and counts."""
-    m = bank.manifest
-    return {
-        "root": str(Path(bank.root).resolve()),
-        "encoder": m.get("encoder"),
-        "fragment_length": m.get("fragment_length"),
-        "stride": m.get("stride"),
-        "counts": m.get("counts"),
-        "schema_version": m.get("schema_version"),
-    }
-
-
-def _open_retriever(run: RunConfig, bank: Any, encoder: Any) -> Any:
-    from raea.bank import MemoryBank, Retriever, RetrieverConfig
-
-    generator = run.require("generator")
-    if bank is None:
-        bank = run.bank_path
-        if bank is None:
-            raise RunError(f"{run.path}: the policy retrieves (k={generator['k']}) but has no bank_path")
-    if isinstance(bank, str | Path):
-        if not Path(bank).exists():
-            raise RunError(f"{run.path}: memory bank {str(bank)!r} does not exist; pass bank=...")
-        bank = MemoryBank.open(bank)
-    if bank.fragment_length != generator["fragment_length"]:
-        raise RunError(
-            f"{run.path}: bank fragment_length {bank.fragment_length} != the generator's {generator['fragment_length']}"
-        )
-    rcfg = dict(run.get("retriever") or {})
-    rcfg["k"] = int(generator["k"])
-    return Retriever(bank, encoder, RetrieverConfig(**rcfg))
-
-
 def _bounds(value: Any) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
     lo, hi = value
     return (float(lo[0]), float(lo[1]), float(lo[2])), (float(hi[0]), float(hi[1]), float(hi[2]))
-
-
-def resize_image(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    """Resizes a uint8 ``(H, W, 3)`` image to ``hw`` with PIL bilinear, as training's images were
-    rendered at that size (a no-op at the same size)."""
-    if image.shape[:2] == hw:
-        return image
-    from PIL import Image
-
-    return np.asarray(Image.fromarray(image).resize((hw[1], hw[0]), Image.Resampling.BILINEAR), np.uint8)

@@ -1,7 +1,12 @@
-"""Simulators and demonstration collection (paper §4: Meta-World evaluation).
+"""Simulators and demonstration collection (paper §4), behind one registry.
 
-``raea.sim.metaworld`` wraps Meta-World v3 tasks, ``raea.sim.instructions`` holds five paraphrases per
-task, ``raea.sim.speech`` speaks them with espeak-ng, and ``raea.sim.collect`` runs the scripted experts
-into a LeRobot v3.0 dataset (``raea collect metaworld``). Submodules are imported on demand so that
-importing :mod:`raea.sim` does not load MuJoCo.
+:mod:`raea.sim.base` holds the :class:`Env` protocol, the frozen :class:`SuiteSpec` of a simulator and the
+registry (:func:`get_suite`); each simulator lives in its own module (``raea.sim.metaworld``), imported
+only when its suite is first asked for, so importing :mod:`raea.sim` loads no simulator.
+:mod:`raea.sim.collect` runs a suite's scripted experts into a LeRobot v3.0 dataset (``raea collect``);
+:mod:`raea.sim.speech` speaks instructions with espeak-ng.
 """
+
+from raea.sim.base import REGISTRY, Env, SimError, SuiteSpec, get_suite, register_suite, suite_names
+
+__all__ = ["REGISTRY", "Env", "SimError", "SuiteSpec", "get_suite", "register_suite", "suite_names"]

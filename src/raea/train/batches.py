@@ -89,7 +89,7 @@ class DemoBatchSource:
                 obs = f.pooled[t].mean(axis=1)  # (n, 1280)
                 _, ids[rows] = self.retriever.retrieve(
                     query_inputs(self.query, f.instr[para[rows]], obs, t == 0),
-                    exclude=Filter(episodes=frozenset({f.episode_id})),
+                    exclude=Filter(episode_keys=frozenset({f.key})),
                     training=self.training,
                     rng=rng,
                 )

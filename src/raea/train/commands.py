@@ -25,7 +25,7 @@ from raea.atomic import write_json_atomic
 from raea.datasets import EpisodeSource, open_dataset
 from raea.device import describe_machine, resolve_device
 from raea.encoders.spoken import check_instruction_mode
-from raea.errors import UserError
+from raea.errors import UserError, differences
 from raea.policy.batch import check_query_mode
 from raea.policy.configuration_raea import (
     CROSS_ATTENTION_CHOICES,
@@ -36,8 +36,8 @@ from raea.policy.configuration_raea import (
     parse_observation,
 )
 from raea.policy.modeling_raea import RAEAGenerator, param_count
-from raea.policy.policy import bank_identity, save_generator
-from raea.run import CONFIG_NAME, STATS_NAME, SUMMARY_NAME, RunConfig
+from raea.policy.persistence import bank_identity, save_generator
+from raea.run import CONFIG_NAME, STATS_NAME, SUMMARY_NAME, RunConfig, write_run_config
 from raea.train.batches import DemoBatchSource
 from raea.train.features import dataset_fingerprint, demo_features, demo_normalizer
 from raea.train.trainer import TrainConfig, Trainer, get_preset
@@ -283,19 +283,54 @@ def _pointcloud_bounds(cmd: TrainCmd, dataset: EpisodeSource) -> Any:
     return bounds
 
 
-def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
-    """Runs ``raea train``; ``encoder`` overrides the default frozen encoders (tests). Returns the summary."""
+RESUME_FREE = (
+    "out",
+    "progress",
+    "threads",
+    "checkpoint_every",
+    "device",
+    "cache_dir",
+    "val_demos",
+    "demos",
+    "bank",
+)
+"""``raea train`` options that may differ between a run and its resumption (they do not change what it learns;
+the demos and the bank are compared by their resolved paths and content fingerprints instead)."""
+
+
+@dataclass
+class _Prepared:
+    """Everything a training run needs before its first step."""
+
+    dataset: EpisodeSource
+    cameras: list[str]
+    encoder: Any
+    cache: Path
+    bounds: Any
+    features: list
+    config: RAEAConfig
+    normalizer: Any
+    retriever: Any
+    source: DemoBatchSource
+    run: RunConfig
+
+
+def _prepare(cmd: TrainCmd, encoder: Any | None) -> _Prepared:
+    """Opens the demos and the bank, caches the features and builds the batch source and the run's config."""
     from raea.bank import MemoryBank, Retriever, RetrieverConfig
     from raea.encoders import default_cache_dir, encoders_for
 
-    t0 = time.perf_counter()
-    device = resolve_device(cmd.device)
     dataset = open_dataset(cmd.demos)
     if len(dataset) == 0:
         raise UserError(f"--demos {str(cmd.demos)!r} holds no episodes")
     cameras = (
         [c.strip() for c in cmd.cameras.split(",") if c.strip()] if cmd.cameras else list(dataset.cameras)
     )
+    unknown = [c for c in cameras if c not in dataset.cameras]
+    if unknown:
+        raise UserError(
+            f"--cameras {unknown} are not in the demos {str(cmd.demos)!r}; it has {dataset.cameras}"
+        )
     bank = MemoryBank.open(cmd.bank) if cmd.retrieval and cmd.bank is not None else None
     if encoder is None:
         encoder = encoders_for(bank.manifest["encoder"] if bank is not None else None)
@@ -325,62 +360,130 @@ def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
         query=cmd.query,
         fragment_dropout=cmd.fragment_dropout,
     )
-    run = _run_config(cmd, dataset, cameras, features, bank, encoder, rcfg)
-    t_features = time.perf_counter() - t0
-    torch.manual_seed(cmd.seed)
-    generator = RAEAGenerator(config)
-    tc = TrainConfig(
-        preset=cmd.preset,
-        steps=cmd.steps or DEFAULT_STEPS,
-        batch_size=cmd.batch_size,
-        lr=cmd.lr,
-        seed=cmd.seed,
-        checkpoint_every=cmd.checkpoint_every,
-        threads=cmd.threads,
-        progress=cmd.progress,
-        device=device,
+    run = _run_config(cmd, dataset, cameras, features, bank, encoder, rcfg).with_updates(
+        generator=config.to_dict()
+    )
+    return _Prepared(
+        dataset, cameras, encoder, cache, bounds, features, config, normalizer, retriever, source, run
     )
 
-    def write_extra(folder: Path) -> None:
-        normalizer.save(folder / STATS_NAME)
-        write_json_atomic(folder / CONFIG_NAME, run.with_updates(generator=config.to_dict()).to_json())
 
-    result = Trainer(generator, source, tc, cmd.out, write_extra=write_extra).train()
-    save_generator(cmd.out, generator, normalizer, run)
-    val = {}
-    if cmd.val_demos is not None:
-        val = validate(
-            generator,
-            normalizer,
-            retriever,
-            encoder,
-            cameras,
-            cmd.val_demos,
-            cache,
-            query=cmd.query,
-            instruction=cmd.instruction,
-            pointcloud_bounds=bounds,
-            seed=cmd.seed,
-            train_demos=dataset,
-            progress=cmd.progress,
-        )
-        print(
-            f"validation: action-chunk MSE {val['val_mse_raw']:.5f} raw ({val['val_mse']:.4f} normalised) "
-            f"on {int(val['val_samples'])} samples"
-        )
-    summary = {
-        **result,
-        **val,
-        "samples": len(source),
-        "episodes": len(features),
-        "params": param_count(generator),
-        "feature_seconds": t_features,
-        "total_seconds": time.perf_counter() - t0,
-        "machine": describe_machine(),
-        "device": device,
+def _settings(run: RunConfig) -> dict[str, Any]:
+    """What a run learns from: a checkpoint is resumed only when these are the same."""
+    train = {k: v for k, v in (run.get("train") or {}).items() if k not in RESUME_FREE}
+    return {
+        "policy_type": run.policy_type,
+        "demos": str(run.demos_path),
+        "dataset_fingerprint": run.get("dataset_fingerprint"),
+        "bank": str(run.bank_path),
+        "bank_identity": run.get("bank_identity"),
+        "encoder_identity": run.get("encoder_identity"),
+        "generator": run.get("generator"),
+        "train": train,
     }
-    write_json_atomic(cmd.out / SUMMARY_NAME, summary)
+
+
+def check_resumable(out: Path, run: RunConfig) -> None:
+    """Refuses to continue a run folder that holds a run of other settings (it would mix the two).
+
+    Raises:
+        RunError: the folder's checkpoint (or finished run) was trained with other settings; the message
+            names up to six of them.
+    """
+    from raea.run import RunError, read_run_config
+    from raea.train.trainer import latest_checkpoint
+
+    latest = latest_checkpoint(out)
+    where = latest if latest is not None else out
+    if not (where / CONFIG_NAME).is_file():
+        return
+    previous = read_run_config(where)
+    problems = differences(_settings(previous), _settings(run), "settings")
+    if problems:
+        shown = "; ".join(
+            p.replace(" on disk, ", " there, ").replace(" requested", " now") for p in problems[:6]
+        )
+        raise RunError(
+            f"--out {str(out)!r} holds a run trained with other settings ({shown}); rerun with its settings to "
+            "resume it, or give another --out"
+        )
+
+
+def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
+    """Runs ``raea train``; ``encoder`` overrides the default frozen encoders (tests). Returns the summary.
+
+    The run folder is locked while training; a checkpoint in it is resumed only if it was trained with the
+    same settings (:func:`check_resumable`).
+    """
+    from raea.atomic import folder_lock
+    from raea.run import LOCK_NAME, RunError
+
+    t0 = time.perf_counter()
+    device = resolve_device(cmd.device)
+    with folder_lock(cmd.out, LOCK_NAME, "another raea train", RunError):
+        p = _prepare(cmd, encoder)
+        check_resumable(cmd.out, p.run)
+        t_features = time.perf_counter() - t0
+        torch.manual_seed(cmd.seed)
+        generator = RAEAGenerator(p.config)
+        tc = TrainConfig(
+            preset=cmd.preset,
+            steps=cmd.steps or DEFAULT_STEPS,
+            batch_size=cmd.batch_size,
+            lr=cmd.lr,
+            seed=cmd.seed,
+            checkpoint_every=cmd.checkpoint_every,
+            threads=cmd.threads,
+            progress=cmd.progress,
+            device=device,
+        )
+
+        def write_extra(folder: Path) -> None:
+            p.normalizer.save(folder / STATS_NAME)
+            write_run_config(folder, p.run)
+
+        result = Trainer(generator, p.source, tc, cmd.out, write_extra=write_extra).train()
+        save_generator(cmd.out, generator, p.normalizer, p.run)
+        val = _validation(cmd, p, generator)
+        summary = {
+            **result,
+            **val,
+            "samples": len(p.source),
+            "episodes": len(p.features),
+            "params": param_count(generator),
+            "feature_seconds": t_features,
+            "total_seconds": time.perf_counter() - t0,
+            "machine": describe_machine(),
+            "device": device,
+        }
+        write_json_atomic(cmd.out / SUMMARY_NAME, summary)
     return summary
+
+
+def _validation(cmd: TrainCmd, p: _Prepared, generator: RAEAGenerator) -> dict[str, float]:
+    """``--val-demos``: the held-out action-chunk error of the trained generator (empty without it)."""
+    if cmd.val_demos is None:
+        return {}
+    val = validate(
+        generator,
+        p.normalizer,
+        p.retriever,
+        p.encoder,
+        p.cameras,
+        cmd.val_demos,
+        p.cache,
+        query=cmd.query,
+        instruction=cmd.instruction,
+        pointcloud_bounds=p.bounds,
+        seed=cmd.seed,
+        train_demos=p.dataset,
+        progress=cmd.progress,
+    )
+    print(
+        f"validation: action-chunk MSE {val['val_mse_raw']:.5f} raw ({val['val_mse']:.4f} normalised) "
+        f"on {int(val['val_samples'])} samples"
+    )
+    return val
 
 
 def train(cmd: TrainCmd) -> int:

@@ -37,6 +37,8 @@ class EpisodeFeatures:
         actions, proprio: ``(T, 9)`` float32 padded raw values; action_mask, proprio_mask: ``(9,)`` bool.
         pointcloud: ``(T, P, 1280)`` float32 point-cloud depth-view vectors, or ``None`` (only attached by
             :func:`with_observation_modality` for ``use_pointcloud`` runs).
+        key: the episode's content identity (its dataset's ``episode_key``): retrieval in training never
+            returns fragments of the sample's own episode.
     """
 
     episode_id: str
@@ -50,6 +52,7 @@ class EpisodeFeatures:
     proprio: np.ndarray
     proprio_mask: np.ndarray
     pointcloud: np.ndarray | None = None
+    key: str = ""
 
     @property
     def length(self) -> int:
@@ -57,15 +60,16 @@ class EpisodeFeatures:
 
 
 def dataset_fingerprint(dataset: Any) -> str:
-    """sha256[:16] of the dataset's info.json and every episode's cheap metadata."""
+    """sha256[:16] of the dataset's content: ``info.json``, every episode's metadata and its files' content
+    (:meth:`~raea.datasets.EpisodeSource.episode_key`), so a changed data or video file gives a new key."""
     h = hashlib.sha256()
     info = Path(dataset.root) / "meta" / "info.json"
     if info.is_file():
         h.update(info.read_bytes())
     for i in range(len(dataset)):
-        meta = dataset.episode_meta(i)
-        meta = {k: v for k, v in meta.items() if k != "embodiment"}
+        meta = {k: v for k, v in dataset.episode_meta(i).items() if k != "embodiment"}
         h.update(json.dumps(meta, sort_keys=True, default=str).encode())
+        h.update(dataset.episode_key(i).encode())
     return h.hexdigest()[:16]
 
 
@@ -116,7 +120,10 @@ def cache_features(
         with np.load(npz) as z:
             arrays = {name: z[name] for name in z.files}
         episode_id, task, embodiment = json.loads(str(arrays.pop("meta")))
-        out.append(EpisodeFeatures(episode_id, task, embodiment, np.load(tok, mmap_mode="r"), **arrays))
+        tokens = np.load(tok, mmap_mode="r")
+        out.append(
+            EpisodeFeatures(episode_id, task, embodiment, tokens, **arrays, key=dataset.episode_key(i))
+        )
     return out
 
 

@@ -2,8 +2,8 @@
 
 The optimiser settings come from a named preset (:data:`PRESETS`): ``"paper"`` is the paper's (AdamW lr
 3e-5, weight decay 1e-6, linear decay with 2% warm-up, grad-clip 1.0); ``"cpu"`` (the default) is the same
-recipe with lr 1e-3, which trains the small CPU-sized generator far faster in a short budget (measured by
-``benchmarks/bench_train.py presets``; numbers in the module's report / BENCHMARKS.md).
+recipe with lr 1e-3, which trains the small CPU-sized generator far faster in a short budget
+(BENCHMARKS.md, "Training").
 
 Training is seeded and resumable bit-exactly: batches are a pure function of ``(seed, step)`` (see
 :class:`BatchSource`), and a checkpoint holds model, optimiser, scheduler, RNG states and step. Checkpoints
