@@ -65,7 +65,13 @@ def _bank(argv: list[str], prog: str) -> int:
         VerifyCmd: run_verify,
         QueryCmd: run_query,
     }
-    commands = {"build": BuildCmd, "add": AddCmd, "info": InfoCmd, "verify": VerifyCmd, "query": QueryCmd}
+    commands: dict[str, Callable[..., Any]] = {
+        "build": BuildCmd,
+        "add": AddCmd,
+        "info": InfoCmd,
+        "verify": VerifyCmd,
+        "query": QueryCmd,
+    }
     return handlers[type(cmd := _parse_group(commands, argv, prog))](cmd)
 
 

@@ -225,7 +225,9 @@ class RunConfig:
                 seed=int(data.get("seed", 0)),
                 demos_path=_optional_path(run_dir, data.get("demos_path", data.get("demos"))),
                 bank_path=_optional_path(run_dir, data.get("bank_path")),
-                extra={k: v for k, v in data.items() if k not in _TYPED and k != "demos"},
+                extra={
+                    k: v for k, v in data.items() if k not in _TYPED and k not in ("demos", "config_sha256")
+                },
                 run_dir=run_dir,
                 schema_version=version,
             )
@@ -266,14 +268,41 @@ def read_run_config(run_dir: str | Path) -> RunConfig:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise RunError(f"{path}: not valid JSON ({e})") from e
+    if isinstance(data, dict) and "config_sha256" in data and data["config_sha256"] != _config_sha256(data):
+        raise RunError(
+            f"{path}: changed after raea wrote it (its config_sha256 does not match); if the edit was yours, "
+            "delete the config_sha256 line to accept it"
+        )
     return RunConfig.from_json(data, run_dir)
 
 
 def write_run_config(run_dir: str | Path, config: RunConfig) -> Path:
-    """Writes ``RUN/config.json`` atomically (the run's commit point); returns its path."""
-    path = Path(run_dir) / CONFIG_NAME
-    write_json_atomic(path, config.to_json())
+    """Writes ``RUN/config.json`` atomically (the run's commit point); returns its path.
+
+    It records the sha256 and size of the run's files (its kind's :data:`REQUIRED` files that are there),
+    so that a changed weights file is refused, and a checksum of itself (``config_sha256``).
+    """
+    from raea.integrity import Stamps, sha256_file
+
+    run_dir = Path(run_dir)
+    stamps = Stamps(run_dir)
+    files = {}
+    for name in REQUIRED.get(config.policy_type, ((), ()))[0]:
+        if (run_dir / name).is_file():
+            sha = sha256_file(run_dir / name)
+            files[name] = {"sha256": sha, "size": (run_dir / name).stat().st_size}
+            stamps.record(run_dir / name, sha)
+    stamps.save()
+    data = {**config.to_json(), "files": files}
+    data["config_sha256"] = _config_sha256(data)
+    path = run_dir / CONFIG_NAME
+    write_json_atomic(path, data)
     return path
+
+
+def _config_sha256(data: Mapping[str, Any]) -> str:
+    body = {k: v for k, v in data.items() if k != "config_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def policy_checksum(run_dir: str | Path) -> str:
@@ -353,12 +382,15 @@ REQUIRED: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 
 
 def check_run(cfg: RunConfig) -> None:
-    """Cheap checks that a run folder is complete, before any work uses it: its kind's files and config
-    fields are there, and its safetensors weights have a readable header.
+    """Cheap checks that a run folder is complete and intact, before any work uses it: its kind's files
+    and config fields are there, the files match the checksums config.json recorded (unchanged files are
+    trusted by their stamps), and its safetensors weights have a readable header.
 
     Raises:
         RunError: naming the missing file or field, or the unreadable weights file.
     """
+    from raea.integrity import Stamps, check_file
+
     folder = cfg.run_dir or Path(".")
     files, fields = REQUIRED[cfg.policy_type]
     for name in files:
@@ -366,6 +398,12 @@ def check_run(cfg: RunConfig) -> None:
             raise RunError(f"{cfg.policy_type} run {str(folder)!r} has no {name}: it is incomplete")
     for key in fields:
         cfg.require(key)
+    stamps = Stamps(folder)
+    for name, stored in (cfg.get("files") or {}).items():
+        problem = check_file(folder / name, stored["sha256"], size=stored.get("size"), stamps=stamps)
+        if problem:
+            raise RunError(f"{problem}; the run folder is corrupt (train it again)")
+    stamps.save()
     if MODEL_NAME in files:
         from safetensors import SafetensorError, safe_open
 

@@ -183,8 +183,8 @@ def test_image_policy_never_queries_the_instruction_and_old_runs_mean_both(world
         policy.select_action(_observation(t))
     assert seen == [{"obs_vec"}] * 3
 
-    # a run written before --query existed: no "query" key -> the paper's rule
-    del cfg["query"]
+    # a run written before --query existed: no "query" key -> the paper's rule (a hand edit: no checksum)
+    del cfg["query"], cfg["config_sha256"]
     (cmd.out / "config.json").write_text(json.dumps(cfg))
     old = RAEAPolicy.from_pretrained(cmd.out, encoder=enc, n_action_steps=1)
     assert old.query_mode == "both"

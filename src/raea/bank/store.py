@@ -19,6 +19,9 @@ from raea.bank.manifest import BankError, read_manifest, vectors_open
 from raea.bank.segments import STRING_COLUMNS, fixed_column, read_segment
 from raea.schema import MAX_DIM
 
+MAX_SEARCH_K = 65_536
+"""The most candidates one search returns (a retriever over-fetches up to 64 times its k <= 1024)."""
+
 PAYLOAD_KEYS = (
     "actions",
     "action_mask",
@@ -180,8 +183,8 @@ class MemoryBank:
             raise BankError(
                 f"queries must be (B, {self.dim}), got a 1-D array of shape {q.shape}; add [None]"
             )
-        if k < 1:
-            raise BankError(f"k must be >= 1, got {k}")
+        if not 1 <= k <= MAX_SEARCH_K:
+            raise BankError(f"k must be in 1..{MAX_SEARCH_K}, got {k}")
         mask = self.allowed(include, exclude)
         found = min(k, max(self._n, 1))  # never ask the index for more rows than the bank holds
         scores, ids = vindex.search(self._index, self.vectors, q, found, self.index_config, allowed=mask)

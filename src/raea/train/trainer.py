@@ -33,10 +33,13 @@ from tqdm.auto import tqdm
 
 from raea.atomic import write_text_atomic
 from raea.errors import UserError, suggest
+from raea.integrity import sha256_file
 from raea.run import CHECKPOINTS_DIR, MODEL_NAME, RunError, load_state_dict_checked, read_safetensors
 
 STATE_TENSORS = "training_state.safetensors"
 """Optimiser moments and RNG states of a checkpoint."""
+CHECKSUMS = "checksums.json"
+"""sha256 of every file of a checkpoint, written last: a checkpoint folder with it is complete."""
 STATE_JSON = "training_state.json"
 """Step, optimiser hyper-parameters, scheduler, the rest of the RNG states and the loss history; written
 after :data:`STATE_TENSORS`, so a checkpoint folder with it is complete."""
@@ -260,6 +263,8 @@ class Trainer:
             (tmp / STATE_JSON).write_text(json.dumps(state))
             if self.write_extra is not None:
                 self.write_extra(tmp)
+            sums = {p.name: sha256_file(p) for p in sorted(tmp.iterdir()) if p.is_file()}
+            (tmp / CHECKSUMS).write_text(json.dumps(sums, indent=1))
             if final.exists():
                 shutil.rmtree(final)
             os.replace(tmp, final)
@@ -276,6 +281,7 @@ class Trainer:
         Raises:
             RunError: a file of the checkpoint is missing, corrupt or does not fit the model.
         """
+        _check_checkpoint(folder)
         load_state_dict_checked(self.model, folder / MODEL_NAME)
         tensors = read_safetensors(folder / STATE_TENSORS)
         try:
@@ -355,15 +361,30 @@ def _training_state(trainer: Trainer) -> tuple[dict[str, torch.Tensor], dict]:
     return tensors, state
 
 
+def _check_checkpoint(folder: Path) -> None:
+    """Refuses a checkpoint whose files do not match the checksums it was written with."""
+    try:
+        sums = json.loads((folder / CHECKSUMS).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise RunError(
+            f"checkpoint {folder}: unreadable {CHECKSUMS} ({e}); delete the checkpoint to restart"
+        ) from e
+    for name, sha in sums.items():
+        if not (folder / name).is_file() or sha256_file(folder / name) != sha:
+            raise RunError(
+                f"checkpoint {folder}: {name} is missing or corrupt; delete the checkpoint to restart"
+            )
+
+
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    """The newest complete checkpoint folder of ``run_dir``, or ``None``."""
+    """The newest complete checkpoint folder of ``run_dir`` (one with its checksums), or ``None``."""
     root = Path(run_dir) / CHECKPOINTS_DIR
     pointer = root / "latest"
     if pointer.is_file():
         folder = root / pointer.read_text().strip()
-        if (folder / STATE_JSON).is_file():
+        if (folder / CHECKSUMS).is_file():
             return folder
-    folders = sorted(p for p in root.glob("step-*") if (p / STATE_JSON).is_file())
+    folders = sorted(p for p in root.glob("step-*") if (p / CHECKSUMS).is_file())
     return folders[-1] if folders else None
 
 
