@@ -57,11 +57,12 @@ class Throughput:
 
 def run_success(cfg: Success) -> dict:
     """Runs the expert state-only and returns per-task successes and first-success steps."""
+    from raea.sim.base import get_suite
     from raea.sim.collect import episode_seed
-    from raea.sim.metaworld import MetaWorldEnv, resolve_tasks
+    from raea.sim.metaworld import MetaWorldEnv
 
     results = {}
-    for task in resolve_tasks(cfg.tasks):
+    for task in get_suite("metaworld").resolve_tasks(cfg.tasks):
         firsts: list[int | None] = []
         with MetaWorldEnv(task, render=False) as env:
             for j in range(cfg.episodes):

@@ -57,12 +57,13 @@ class Bench:
 
 def build_synthetic_bank(root: Path, encoder: object, n: int, L: int = 8, per_segment: int = 10_000) -> None:
     """A bank of ``n`` fragments with synthetic payloads and clustered memory vectors."""
-    from raea.bank.build import BankWriter, BuildConfig, EpisodeInfo
+    from raea.bank.build import BuildConfig
+    from raea.bank.writer import BankWriter, EpisodeInfo
 
     rng = np.random.default_rng(0)
     writer = BankWriter(root, encoder, BuildConfig(fragment_length=L, stride=L), list(CAMERAS))
     try:
-        if writer.manifest["vectors"]["rows"] >= n:
+        if writer.manifest["vectors"]["rows"] >= n and writer.manifest.get("complete"):
             return
         dim = writer.manifest["dim"]
         centres = rng.standard_normal((256, dim)).astype(np.float32)
@@ -94,11 +95,12 @@ def build_synthetic_bank(root: Path, encoder: object, n: int, L: int = 8, per_se
             mem = centres[rng.integers(0, 256, m)] + 0.6 * rng.standard_normal((m, dim)).astype(np.float32)
             mem /= np.linalg.norm(mem, axis=1, keepdims=True)
             eps = [
-                EpisodeInfo("synthetic", f"syn/{e:07d}", EMB)
+                EpisodeInfo("synthetic", f"syn/{e:07d}", f"syn-{e:07d}", EMB)
                 for e in sorted({(lo + i) // 20 for i in range(m)})
             ]
-            writer.commit(frags, instr_p[proto], obs_p[proto], mem, eps, {})
-        writer.finalize_index()
+            keys = [f"syn-{(lo + i) // 20:07d}" for i in range(m)]
+            writer.commit(frags, keys, (instr_p[proto], obs_p[proto], mem), eps, {})
+        writer.finish()
     finally:
         writer.close()
 
@@ -183,7 +185,7 @@ def main() -> None:
         a = time.perf_counter()
         pooled, tokens = policy._observation_features(obs[t % len(obs)])
         b = time.perf_counter()
-        ret = policy._retrieve(instr, pooled.mean(axis=0), first_frame=t == 0)
+        ret = policy._retrieve(instr, pooled.mean(axis=0), t == 0, None)
         c = time.perf_counter()
         batch = {
             "obs_tokens": tokens[None],

@@ -18,8 +18,8 @@ from raea.cli import COMMANDS, main
 
 GROUPS = {
     "data": ("info", "verify"),
-    "bank": ("build", "info", "verify", "query"),
-    "baseline": ("mlp", "vinn"),
+    "bank": ("build", "add", "info", "verify", "query"),
+    "baseline": ("mlp", "vinn", "play"),
 }
 
 
@@ -33,7 +33,7 @@ def _help_argv() -> list[list[str]]:
             if name not in ("collect", "eval", "reproduce")
             else [name, "metaworld", "--help"]
         )
-    return out
+    return [*out, ["reproduce", "metaworld-generalist", "--help"]]
 
 
 @pytest.mark.parametrize("argv", _help_argv(), ids=lambda a: " ".join(a[:-1]))
@@ -130,6 +130,15 @@ CASES = [
     (["train", "--demos", "{ds}", "--out", "{root}/r", "--cameras", ","], "--cameras"),
     (["train", "--demos", "{ds}", "--out", "{root}/r", "--k", "0", "--cameras", "nope"], "nope"),
     (["train", "--demos", "{ds}", "--out", "{root}/r", "--pointcloud-bounds", "1,2"], "--pointcloud-bounds"),
+    (["train", "--demos", "{ds}", "--out", "{root}/r", "--retrieval-scope", "tsk"], "'tsk'"),
+    (["train", "--demos", "{ds}", "--out", "{root}/r", "--instruction-dropout", "2"], "--instruction-dropout"),
+    (["train", "--demos", "{ds}", "--out", "{root}/r", "--tokens", "flat"], "'flat'"),
+    (["train", "--demos", "{ds}", "--out", "{root}/r", "--anchor", "-1"], "--anchor"),
+    (["train", "--demos", "{ds}", "--out", "{root}/r", "--method", "../x"], "--method"),
+    (["train", "--demos", "{ds}", "--out", "{root}/r", "--layers", "0"], "--layers"),
+    (["train", "--demos", "{ds}", "--out", "{root}/r", "--init", "{root}/missing"], "missing"),
+    (["train", "--demos", "{ds}", "--out", "{root}/r", "--init", "{run}", "--steps", "0"], "not a RAEA"),
+    (["train", "--demos", "{ds}", "--out", "{root}/r", "--k", "0", "--tasks", "nope-v3"], "nope-v3"),
     (["validate", "--policy", "{root}/missing", "--demos", "{ds}"], "missing"),
     (["validate", "--policy", "{run}", "--demos", "{ds}"], "not a 'raea train' run"),
     (["baseline", "mlp", "--demos", "{root}/missing", "--out", "{root}/m"], "missing"),
@@ -137,6 +146,8 @@ CASES = [
     (["baseline", "mlp", "--demos", "{ds}", "--out", "{root}/m", "--steps", "0"], "steps"),
     (["baseline", "vinn", "--demos", "{ds}", "--out", "{root}/v", "--k", "0"], "k"),
     (["baseline", "vinn", "--demos", "{ds}", "--out", "{root}/v", "--tasks", ""], "--tasks"),
+    (["baseline", "play", "--bank", "{root}/missing", "--demos", "{ds}", "--out", "{root}/p"], "missing"),
+    (["baseline", "play", "--bank", "{empty}", "--demos", "{ds}", "--out", "{root}/p"], "not a memory bank"),
     (["eval", "metawrld", "--policy", "{run}"], "metawrld"),
     (["eval", "metaworld", "--policy", "{root}/missing"], "missing"),
     (["eval", "metaworld", "--policy", "{empty}"], "no config.json"),
@@ -155,6 +166,10 @@ CASES = [
     (["reproduce", "metaworld", "--tasks", ""], "--tasks"),
     (["reproduce", "metaworld", "--workers", "0"], "--workers"),
     (["reproduce", "metaworld", "--work", "{file}"], "file.txt"),
+    (["reproduce", "metaworld-generalist", "--preset", "quik"], "quik"),
+    (["reproduce", "metaworld-generalist", "--demos", "0"], "--demos"),
+    (["reproduce", "metaworld-generalist", "--methods", "gen,gne"], "gne"),
+    (["reproduce", "metawrld-generalist"], "metawrld"),
 ]
 
 

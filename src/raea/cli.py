@@ -88,9 +88,10 @@ def _validate(argv: list[str], prog: str) -> int:
 
 
 def _baseline(argv: list[str], prog: str) -> int:
-    from raea.baselines.commands import MLPCommand, VINNCommand, run_baseline
+    from raea.baselines.commands import MLPCommand, PlayCommand, VINNCommand, run_baseline
 
-    return run_baseline(_parse_group({"mlp": MLPCommand, "vinn": VINNCommand}, argv, prog))
+    group: dict[str, Callable[..., Any]] = {"mlp": MLPCommand, "vinn": VINNCommand, "play": PlayCommand}
+    return run_baseline(_parse_group(group, argv, prog))
 
 
 def _eval(argv: list[str], prog: str) -> int:
@@ -100,9 +101,18 @@ def _eval(argv: list[str], prog: str) -> int:
 
 
 def _reproduce(argv: list[str], prog: str) -> int:
+    if argv and argv[0].endswith(GENERALIST_SUFFIX):  # raea reproduce metaworld-generalist ...
+        from raea.eval.reproduce.generalist import GeneralistCmd, reproduce_generalist
+
+        suite = argv[0].removesuffix(GENERALIST_SUFFIX)
+        return reproduce_generalist(_parse(GeneralistCmd, [*argv[1:], "--suite", suite], f"{prog} {argv[0]}"))
     from raea.eval.reproduce import ReproduceCmd, reproduce
 
     return reproduce(_parse(ReproduceCmd, argv, prog))
+
+
+GENERALIST_SUFFIX = "-generalist"
+"""``raea reproduce SUITE-generalist``: the generalist comparison on SUITE."""
 
 
 COMMANDS: dict[str, tuple[Callable[[list[str], str], int], str]] = {
@@ -111,7 +121,10 @@ COMMANDS: dict[str, tuple[Callable[[list[str], str], int], str]] = {
     "bank": (_bank, "Build, inspect, verify and query a policy memory bank."),
     "train": (_train, "Train the policy generator by behaviour cloning."),
     "validate": (_validate, "Held-out action-chunk error of a trained run (choose settings on this)."),
-    "baseline": (_baseline, "Train a baseline on the same demos (pretrained-feature MLP, VINN)."),
+    "baseline": (
+        _baseline,
+        "Train a baseline on the same demos (pretrained-feature MLP, VINN, retrieve-and-play).",
+    ),
     "eval": (_eval, "Roll trained policies out in a suite's simulator and report success rates."),
     "reproduce": (_reproduce, "Run the paper's experiment on a suite end to end and write a report."),
 }

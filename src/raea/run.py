@@ -2,12 +2,13 @@
 
 A run folder holds ``config.json`` (a :class:`RunConfig`), the weights (``model.safetensors``), the
 normalisation statistics (``stats.json``), for trained runs ``train_summary.json`` and ``checkpoints/``,
-and for the evaluation harness nothing else. ``config.json`` is written last, so a folder with one is a
-finished run. Every policy kind (RAEA and its retrieval-off network, the MLP and VINN baselines, the
+and for the evaluation harness nothing else. ``config.json`` is written after the files it records the
+checksums of, so a folder with one is a finished run. Every policy kind (RAEA and its retrieval-off network, the MLP and VINN baselines, the
 scripted expert, random actions) is loaded through :func:`load_policy`, which dispatches on the run's
 ``policy_type`` through :data:`POLICY_KINDS`.
 
-Adding a policy kind: write its loader (``RunConfig -> Policy``) and add one line to :data:`POLICY_KINDS`.
+Adding a policy kind: write its loader (``RunConfig -> Policy``), then add its name to :data:`POLICY_TYPES`,
+its loader to :data:`POLICY_KINDS` and the files and fields its folder needs to :data:`REQUIRED`.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ LOCK_NAME = ".raea-run.lock"
 SCHEMA_VERSION = 1
 """Version of ``config.json``'s layout; a config without one was written before versioning (read as 1)."""
 
-POLICY_TYPES = ("raea", "mlp", "vinn", "expert", "random")
+POLICY_TYPES = ("raea", "mlp", "vinn", "play", "expert", "random")
 """The policy kinds a run folder can hold (the keys of :data:`POLICY_KINDS`)."""
 
 _TYPED = (
@@ -60,7 +61,7 @@ class RunError(UserError):
 
 @runtime_checkable
 class Policy(Protocol):
-    """What the evaluation harness (and the server) need from a policy."""
+    """What the evaluation harness needs from a policy."""
 
     def reset(self) -> None:
         """Starts a new episode: clears action queues and retrieval state."""
@@ -375,6 +376,7 @@ REQUIRED: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "raea": ((MODEL_NAME, STATS_NAME), ("generator", "embodiment")),
     "mlp": ((MODEL_NAME,), ("mlp", "encoder_identity")),
     "vinn": (("vinn.npz",), ("vinn", "encoder_identity")),
+    "play": ((), ("embodiment", "encoder_identity")),
     "expert": ((), ()),
     "random": ((), ()),
 }
@@ -433,6 +435,12 @@ def _load_vinn(cfg: RunConfig, **kwargs: Any) -> Policy:
     return VINNPolicy.from_run(cfg)
 
 
+def _load_play(cfg: RunConfig, **kwargs: Any) -> Policy:
+    from raea.baselines.play import RetrievePlayPolicy
+
+    return RetrievePlayPolicy(cfg, bank=kwargs.get("bank"), encoder=kwargs.get("encoder"))
+
+
 def _load_expert(cfg: RunConfig, **kwargs: Any) -> Policy:
     from raea.eval.reference import ExpertPolicy
 
@@ -451,6 +459,7 @@ POLICY_KINDS: dict[str, Callable[..., Policy]] = {
     "raea": _load_raea,
     "mlp": _load_mlp,
     "vinn": _load_vinn,
+    "play": _load_play,
     "expert": _load_expert,
     "random": _load_random,
 }

@@ -80,3 +80,16 @@ def test_real_bank_with_an_evaluated_task_is_refused(bank, tmp_path):
     with pytest.raises(LeakageError, match=r"holds evaluated task\(s\) \['hammer-v3'\]"):
         check_leakage(cfg, ["drawer-open-v3", "hammer-v3"], [1_000_000_000])
     check_leakage(cfg, ["drawer-open-v3", "assembly-v3"], [1_000_000_000])  # the other tasks: allowed
+
+
+def test_a_memory_of_the_runs_own_target_demos_is_allowed_up_to_its_demo_count(bank, tmp_path):
+    """A generalist's memory holds the target demos of the task it is evaluated on (its memory_tasks):
+    allowed with at most num_demos episodes of the task; any other evaluated task in the bank is not."""
+    base = {"policy_type": "random", "bank_path": str(bank), "memory_tasks": ["hammer-v3"]}
+    cfg = read_run_config(make_run(tmp_path, "m2", {**base, "num_demos": 2}))
+    check_leakage(cfg, ["hammer-v3"], [1_000_000_000])
+    with pytest.raises(LeakageError, match="holds evaluated task"):
+        check_leakage(cfg, ["hammer-v3", "door-open-v3"], [1_000_000_000])
+    few = read_run_config(make_run(tmp_path, "m1", {**base, "num_demos": 1}))
+    with pytest.raises(LeakageError, match="more than the run's 1 target demonstrations"):
+        check_leakage(few, ["hammer-v3"], [1_000_000_000])

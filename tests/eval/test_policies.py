@@ -119,3 +119,9 @@ def test_validation_may_use_a_same_task_bank_whose_episodes_start_elsewhere(tmp_
     shutil.move(src, tmp_path / "moved")
     with pytest.raises(LeakageError, match="bank-demos"):
         check_leakage(cfg, ["drawer-open-v3"], [10, 11], task_in_bank=True)
+
+
+def test_every_policy_kind_is_named_loadable_and_has_its_requirements() -> None:
+    from raea.run import POLICY_KINDS, POLICY_TYPES, REQUIRED
+
+    assert set(POLICY_TYPES) == set(POLICY_KINDS) == set(REQUIRED)

@@ -206,3 +206,17 @@ def test_cli_compares_the_first_policy_with_the_others_from_the_same_starts(
     assert (
         "100.0%" in line and "0.0%" in line and "from the same 2 starts expert alone succeeded on 2" in line
     )
+
+
+def test_the_return_over_the_first_steps_is_recorded_past_a_success(tmp_path, expert_run):
+    """With return_steps the rollout steps on after the first success until then, summing the rewards;
+    the success and its step are those of the first success, as without it."""
+    kw = dict(out=tmp_path / "out", rollouts=2, seeds=[0], videos=0, workers=1, progress=False)
+    plain = evaluate_policy(expert_run, [TASK], **kw).cells[0]
+    long = evaluate_policy(expert_run, [TASK], return_steps=400, **kw).cells[0]
+    assert long.params.return_steps == 400 and plain.params.return_steps is None
+    for a, b in zip(plain.rollouts, long.rollouts, strict=True):
+        assert (a.success, a.steps) == (b.success, b.steps) and a.steps < 400
+        assert a.episode_return is None and b.episode_return is not None and b.episode_return > 0
+    short = evaluate_policy(expert_run, [TASK], return_steps=1, **kw).cells[0]
+    assert all(0 < r.episode_return < b.episode_return for r in short.rollouts)

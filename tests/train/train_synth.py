@@ -115,7 +115,11 @@ class ListSource:
 
 
 def build_toy_bank(
-    root: Path, encoder: MultiModalEncoder, extra: Sequence[Episode] = (), L: int = 4, datasets: Sequence[Path] = ()
+    root: Path,
+    encoder: MultiModalEncoder,
+    extra: Sequence[Episode] = (),
+    L: int = 4,
+    datasets: Sequence[Path] = (),
 ) -> Path:
     """A bank of toy episodes of two other tasks (and ``extra`` episodes, and the episodes of ``datasets``)."""
     from raea.bank import BuildConfig, build_bank

@@ -20,7 +20,7 @@ import tyro
 from raea.bank.build import DEFAULT_FRAGMENT_LENGTH, DEFAULT_STRIDE, BuildConfig, add_episodes, build_bank
 from raea.bank.filters import Filter
 from raea.bank.index import IndexConfig
-from raea.bank.manifest import BankError
+from raea.bank.manifest import BankError, read_manifest
 from raea.bank.retriever import MAX_K, Retriever, RetrieverConfig
 from raea.bank.store import MemoryBank
 from raea.bank.verify import verify_bank
@@ -172,7 +172,8 @@ def run_build(cmd: BuildCmd) -> int:
     for name, ds in datasets:
         fps.setdefault(ds.source, {})[name] = _fingerprint(Path(name))
     existing = (cmd.out / "manifest.json").is_file()
-    encoder = _encoders(MemoryBank.open(cmd.out).manifest["encoder"] if existing else None, cmd.dim, cmd.seed)
+    # an interrupted build (incomplete: MemoryBank.open refuses it) resumes with the encoders it started with
+    encoder = _encoders(read_manifest(cmd.out)["encoder"] if existing else None, cmd.dim, cmd.seed)
     cfg = BuildConfig(
         fragment_length=cmd.fragment_length,
         stride=cmd.stride,

@@ -115,7 +115,7 @@ class Retriever:
     """Top-k diverse retrieval from a :class:`MemoryBank` with the encoder that built it.
 
     Raises:
-        ValueError: the encoder's identity differs from the bank's (both are named).
+        BankError: the encoder's identity differs from the bank's (both are named).
     """
 
     def __init__(self, bank: MemoryBank, encoder: Any, config: RetrieverConfig = RetrieverConfig()) -> None:

@@ -4,8 +4,9 @@ Examples::
 
     raea baseline mlp --demos DS --out RUN     # pretrained-feature MLP (R3M-style)
     raea baseline vinn --demos DS --out RUN    # nearest-neighbour action retrieval (VINN-style)
+    raea baseline play --bank BANK --demos DS --out RUN   # play the nearest retrieved fragment's actions
 
-Both write a RUN dir that ``raea eval --policy RUN`` rolls out.
+Each writes a RUN dir that ``raea eval SUITE --policy RUN`` rolls out.
 """
 
 from __future__ import annotations
@@ -124,7 +125,46 @@ class VINNCommand(_Data):
         )
 
 
-def run_baseline(cmd: MLPCommand | VINNCommand) -> int:
+@dataclass(frozen=True)
+class PlayCommand:
+    """Retrieve-and-play over a memory bank: execute the nearest retrieved fragment's actions."""
+
+    bank: Path
+    """Memory bank holding the target demos (``raea bank add`` them)."""
+    demos: Path
+    """The target demos placed in the bank (they label the run: tasks, demo count, robot)."""
+    out: Path
+    """RUN dir to write."""
+    scope: str = "task"
+    """Retrieval scope: "task" (the observation's task), "instruction" (inferred from it) or "all"."""
+    n_action_steps: int = 4
+    """Actions of each retrieved fragment played before the next retrieval."""
+    seed: int = 0
+    """Recorded training seed (retrieve-and-play is deterministic)."""
+
+    def __post_init__(self) -> None:
+        for flag, path in (("--bank", self.bank), ("--demos", self.demos)):
+            if not path.is_dir():
+                raise UserError(
+                    f"{flag} {str(path)!r} {'is not a folder' if path.exists() else 'does not exist'}"
+                )
+        if self.out.exists() and not self.out.is_dir():
+            raise UserError(f"--out {str(self.out)!r} exists and is not a folder")
+
+    def run(self) -> Path:
+        from raea.baselines.play import build_play
+
+        return build_play(
+            self.bank,
+            self.demos,
+            self.out,
+            scope=self.scope,
+            n_action_steps=self.n_action_steps,
+            seed=self.seed,
+        )
+
+
+def run_baseline(cmd: MLPCommand | VINNCommand | PlayCommand) -> int:
     """The ``raea baseline`` stage: trains (MLP) or builds (VINN) the run folder; returns 0."""
     out = cmd.run()
     print(f"wrote {out} (evaluate with: raea eval SUITE --policy {out} --tasks ...)")

@@ -60,7 +60,7 @@ class EpisodeSource(Protocol):
         ...
 
     def episode_meta(self, i: int) -> dict[str, Any]:
-        """Cheap per-episode facts (no frames): index, length, task, episode_id, seed, instructions, ..."""
+        """Cheap per-episode facts (no frames): episode_index, length, task, episode_id, seed, instructions, ..."""
         ...
 
     def episode_key(self, i: int) -> str:

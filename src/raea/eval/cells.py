@@ -69,6 +69,7 @@ class CellParams:
         max_steps: rollout step limit.
         cameras: cameras the policy sees.
         image_size: rendered image side.
+        return_steps: steps over which each rollout's return was summed (``None``: not recorded).
     """
 
     rollouts: int
@@ -77,6 +78,7 @@ class CellParams:
     max_steps: int
     cameras: tuple[str, ...]
     image_size: int
+    return_steps: int | None = None
 
     def __post_init__(self) -> None:
         if self.rollouts < 1:
@@ -102,6 +104,7 @@ class CellParams:
             max_steps=int(d["max_steps"]),
             cameras=tuple(str(c) for c in d["cameras"]),
             image_size=int(d["image_size"]),
+            return_steps=None if d.get("return_steps") is None else int(d["return_steps"]),
         )
 
     def differences(self, other: CellParams) -> list[str]:
@@ -123,6 +126,9 @@ class RolloutRecord:
         instruction: instruction shown to the policy.
         seconds: wall time of the rollout.
         video: path of the saved mp4 relative to the output folder, or ``None``.
+        retrieval_precision: for a retrieving policy, the share of its retrieved fragments that belong to
+            the evaluated task (``None`` for a policy that retrieves nothing).
+        episode_return: the env's rewards summed over the cell's ``return_steps`` first steps (or ``None``).
     """
 
     seed_index: int
@@ -133,6 +139,8 @@ class RolloutRecord:
     instruction: str
     seconds: float
     video: str | None = None
+    retrieval_precision: float | None = None
+    episode_return: float | None = None
 
 
 @dataclass(frozen=True)
@@ -156,6 +164,12 @@ class CellResult:
     @property
     def rate(self) -> float:
         return self.successes / self.n if self.rollouts else 0.0
+
+    @property
+    def retrieval_precision(self) -> float | None:
+        """Mean share of retrieved fragments from the evaluated task over the rollouts (``None``: none)."""
+        values = [r.retrieval_precision for r in self.rollouts if r.retrieval_precision is not None]
+        return sum(values) / len(values) if values else None
 
     @property
     def cell_id(self) -> CellId:

@@ -1,7 +1,10 @@
 """The leakage guard (paper §4): an evaluation never lets a policy see data of what it is evaluated on.
 
 The memory bank of an evaluated policy must not hold the evaluated tasks, and neither the bank nor the
-policy's demonstrations may hold an episode that starts where an evaluation rollout starts.
+policy's demonstrations may hold an episode that starts where an evaluation rollout starts. One exception
+is declared by the run: its ``memory_tasks`` (a generalist's memory holds the target demonstrations of a
+new task, as its training demos would) may be in the bank, with at most ``num_demos`` episodes each, none
+started where a rollout starts.
 """
 
 from __future__ import annotations
@@ -49,6 +52,34 @@ def bank_source_datasets(bank: Path) -> list[Path]:
     return [Path(d) for src in sources.values() for d in src.get("datasets", {})]
 
 
+def _check_memory(cfg: RunConfig, bank: Path, tasks: Sequence[str], evaluated: set[tuple[str, int]]) -> None:
+    """The bank's episodes of the run's ``memory_tasks``: at most ``num_demos`` per task, from datasets
+    whose episodes of that task start below every rollout start."""
+    from raea.bank import MemoryBank
+
+    mb = MemoryBank.open(bank)
+    task_col, eps = mb.column("task"), mb.column("episode_id")
+    for task in tasks:
+        held = {str(e) for t, e in zip(task_col, eps, strict=True) if t == task}
+        if cfg.num_demos is None or len(held) > cfg.num_demos:
+            raise LeakageError(
+                f"policy {str(cfg.run_dir)!r}: its memory bank {str(bank)!r} holds {len(held)} episodes of the "
+                f"evaluated task {task!r}, more than the run's {cfg.num_demos} target demonstrations"
+            )
+    for ds in bank_source_datasets(bank):
+        if not ds.exists():
+            raise LeakageError(
+                f"bank {str(bank)!r}: its source dataset {str(ds)!r} does not exist; cannot check the bank's "
+                "episodes against the rollout starts"
+            )
+        started = sorted(e for e in _demo_episodes(ds) & evaluated if e[0] in tasks)
+        if started:
+            raise LeakageError(
+                f"policy {str(cfg.run_dir)!r}: its memory bank {str(bank)!r} holds episode(s) (task, env seed) "
+                f"{started[:5]} from {str(ds)!r}, started where the rollouts start"
+            )
+
+
 def check_leakage(
     cfg: RunConfig, tasks: Sequence[str], env_seeds: Iterable[int], *, task_in_bank: bool = False
 ) -> None:
@@ -82,7 +113,11 @@ def check_leakage(
                     f"(task, env seed) {started[:5]} from {str(ds)!r}, started where the rollouts start"
                 )
     elif cfg.bank_path is not None:
+        memory = set(cfg.get("memory_tasks") or ()) & set(tasks)
+        if memory:
+            _check_memory(cfg, cfg.bank_path, sorted(memory), evaluated)
         bank_tasks, bank_eps = bank_contents(cfg.bank_path)
+        tasks = [t for t in tasks if t not in memory]
         overlap = sorted(bank_tasks & set(tasks))
         if overlap:
             raise LeakageError(

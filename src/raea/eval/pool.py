@@ -39,12 +39,15 @@ ENVS_PER_WORKER = 8
 
 @dataclass(frozen=True)
 class RolloutOutcome:
-    """Outcome of one rollout: success flag, steps taken, wall time and (if recorded) tiled frames."""
+    """Outcome of one rollout: success flag, steps taken, wall time, (if recorded) tiled frames, and for a
+    retrieving policy the share of its retrieved fragments that belong to the rollout's task."""
 
     success: bool
     steps: int
     seconds: float
     frames: list[np.ndarray] | None
+    retrieval_precision: float | None = None
+    episode_return: float | None = None
 
 
 def run_episode(
@@ -56,6 +59,7 @@ def run_episode(
     max_steps: int,
     video_cameras: Sequence[str] | None = None,
     lazy_render: bool = True,
+    return_steps: int | None = None,
 ) -> RolloutOutcome:
     """Rolls ``policy`` out once in ``env`` (a :class:`raea.sim.base.Env`) until first success or ``max_steps``.
 
@@ -73,16 +77,20 @@ def run_episode(
         max_steps: step limit.
         video_cameras: if given, the frames of these cameras are tiled and returned.
         lazy_render: skip rendering the observations the policy does not read.
+        return_steps: also sum the env's rewards over the first ``return_steps`` steps (the episode
+            return REGENT normalises), stepping on after a success until then; the success and its step
+            are those of the first success either way.
     """
     start = time.perf_counter()
     policy.reset()
     rendering = bool(getattr(env, "rendering", False))
     lazy = lazy_render and rendering and not video_cameras and hasattr(env, "set_rendering")
     frames: list[np.ndarray] | None = [] if video_cameras else None
-    success, steps = False, 0
+    success, steps, t, total = False, 0, 0, 0.0
+    horizon = return_steps or 0
     obs = env.reset(seed=env_seed)
     try:
-        for t in range(max_steps):
+        while t < max_steps:
             if frames is not None and video_cameras:
                 frames.append(tile_cameras(obs["images"], video_cameras))
             action = np.asarray(
@@ -90,16 +98,23 @@ def run_episode(
             )
             if lazy:
                 env.set_rendering(t + 1 < max_steps and needs_observation(policy))
-            obs, _reward, success, _info = env.step(action)
-            steps = t + 1
-            if success:
+            obs, reward, done, _info = env.step(action)
+            total += float(reward) if t < horizon else 0.0
+            t += 1
+            if done and not success:
+                success, steps = True, t
+            if success and t >= horizon:
                 break
     finally:
         if lazy:
             env.set_rendering(rendering)
+    steps = steps if success else t
     if frames is not None and video_cameras:
         frames.append(tile_cameras(obs["images"], video_cameras))
-    return RolloutOutcome(bool(success), steps, time.perf_counter() - start, frames)
+    retrieved = getattr(policy, "retrieved_tasks", None)
+    precision = sum(t == task for t in retrieved) / len(retrieved) if retrieved else None
+    seconds = time.perf_counter() - start
+    return RolloutOutcome(success, steps, seconds, frames, precision, total if return_steps else None)
 
 
 @dataclass(frozen=True)
@@ -121,6 +136,7 @@ class RolloutJob:
     instruction: str
     video_path: str | None
     video_rel: str | None
+    return_steps: int | None = None
 
 
 class _Worker:
@@ -179,6 +195,7 @@ class _Worker:
             self.max_steps,
             cams if record else None,
             lazy_render=self.lazy_render,
+            return_steps=job.return_steps,
         )
         if record and ep.frames:
             assert job.video_path is not None
@@ -192,6 +209,8 @@ class _Worker:
             job.instruction,
             ep.seconds,
             job.video_rel if record else None,
+            ep.retrieval_precision,
+            ep.episode_return,
         )
 
     def close(self) -> None:

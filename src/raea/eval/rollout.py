@@ -80,6 +80,7 @@ def _jobs_for(run: _RunPlan, key: CellKey, out: Path, videos: int) -> list[Rollo
                     texts[n % len(texts)],
                     str(out / rel) if rel else None,
                     rel,
+                    params.return_steps,
                 )
             )
     return jobs
@@ -92,6 +93,7 @@ def _plan_run(
     rollouts: int,
     seeds: Sequence[int],
     max_steps: int,
+    return_steps: int | None = None,
 ) -> _RunPlan:
     """Reads a run's config, builds its cell parameters and runs the leakage guard for its tasks."""
     cfg = read_run_config(run_dir)
@@ -100,7 +102,13 @@ def _plan_run(
     for task in tasks:
         spec.check_task(task)
     params = CellParams(
-        rollouts, tuple(seeds), policy_checksum(run_dir), max_steps, cfg.cameras, cfg.image_size
+        rollouts,
+        tuple(seeds),
+        policy_checksum(run_dir),
+        max_steps,
+        cfg.cameras,
+        cfg.image_size,
+        return_steps,
     )
     env_seeds = [spec.eval_env_seed(s, r) for s in params.seeds for r in range(rollouts)]
     check_leakage(cfg, tasks, env_seeds)
@@ -136,6 +144,7 @@ def evaluate_runs(
     progress: bool = True,
     render: str = "lazy",
     device: str = "cpu",
+    return_steps: int | None = None,
 ) -> EvalRun:
     """Evaluates several policy runs, each on its tasks, in one process pool; one cell per (run, task).
 
@@ -157,6 +166,8 @@ def evaluate_runs(
         render: ``"lazy"`` renders only the observations a policy reads (same results, faster);
             ``"every"`` renders after every step (for measuring the difference).
         device: where the policies run (``"cpu"``, ``"cuda"``).
+        return_steps: also record each rollout's return over its first ``return_steps`` steps
+            (:func:`raea.eval.pool.run_episode`); ``None`` = not recorded.
 
     Returns:
         The cells in the order of ``runs``, then of each run's tasks.
@@ -178,7 +189,11 @@ def evaluate_runs(
     if not 1 <= max_steps <= spec.max_steps:
         raise UserError(f"max_steps must be in 1..{spec.max_steps} ({spec.title}'s limit), got {max_steps}")
     out = Path(out)
-    owner = _cells([_plan_run(spec, run_dir, tasks, rollouts, seeds, max_steps) for run_dir, tasks in runs])
+    if return_steps is not None and not 1 <= return_steps <= max_steps:
+        raise UserError(f"return_steps must be in 1..max_steps={max_steps}, got {return_steps}")
+    owner = _cells(
+        [_plan_run(spec, run_dir, tasks, rollouts, seeds, max_steps, return_steps) for run_dir, tasks in runs]
+    )
     done: dict[CellKey, CellResult] = {}
     jobs: list[RolloutJob] = []
     for key, plan in owner.items():

@@ -1,4 +1,4 @@
-"""The policy's one observation -> batch transform, shared by training, rollouts and the server (paper §3.2-3.3).
+"""The policy's one observation -> batch transform, shared by training and inference (paper §3.2-3.3).
 
 The generator's inputs (the batch contract documented in :mod:`raea.policy.modeling_raea`) are built
 here and only here:

@@ -3,7 +3,7 @@
 One frozen dataclass, :class:`RAEAConfig`, holds every size and switch of the generator in
 :mod:`raea.policy.modeling_raea`: the main branch, the retrieved-policy processor, the cross-attention
 fusion (Eq. 1-4), the action head, and the baseline / ablation switches of paper Tables 2-3.
-Values are checked in ``__post_init__``; a bad value raises :class:`ValueError` naming it.
+Values are checked in ``__post_init__``; a bad value raises :class:`~raea.errors.UserError` naming it.
 
 The default size (d_model 64, one layer per stage) keeps a 2000-step run on a 2-core CPU near 10 minutes
 (BENCHMARKS.md, "Training").

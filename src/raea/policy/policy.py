@@ -7,7 +7,7 @@ bank (query = instruction + observation at the first frame of an instruction, ob
 afterwards, paper §3.2; or the instruction / the observation only, the run's ``query``), predict a chunk
 of H actions, de-normalise, and play them from an action queue (``n_action_steps`` of each chunk; then a
 new retrieval and prediction). ``reset()`` starts a new episode; :meth:`RAEAPolicy.new_session` gives an
-independent episode state that shares the loaded model (one per client of a server).
+independent episode state that shares the loaded model (e.g. one per concurrent episode).
 
 A saved policy is a run folder (:mod:`raea.run`): ``model.safetensors``, ``config.json`` (generator
 config, embodiment, cameras, image size, encoder identity, the bank's path and identity) and
@@ -41,6 +41,7 @@ from raea.policy.configuration_raea import RAEAConfig
 from raea.policy.modeling_raea import RAEAGenerator
 from raea.policy.normalize import Normalizer
 from raea.policy.persistence import bank_identity, load_generator, open_retriever, save_generator
+from raea.policy.scope import TaskScope, anchor_chunk, anchor_weight, check_anchor, distance_scale
 from raea.run import RunConfig, RunError, read_run_config
 from raea.schema import EmbodimentSpec
 
@@ -59,6 +60,11 @@ class RAEAPolicy:
         n_action_steps: actions of each predicted chunk that are executed (default: the whole chunk).
         include, exclude: ``raea.bank.Filter`` restrictions on retrieval (e.g. the leakage guard).
         device: where the generator runs (``"cpu"``, ``"cuda"``).
+        scope: which fragments a step retrieves from (:data:`raea.policy.scope.SCOPES`; default: the
+            run's ``retrieval_scope``, else ``"all"``): ``"task"`` the observation's task only,
+            ``"instruction"`` the task inferred from the instruction.
+        anchor: REGENT's output anchoring lambda (:func:`raea.policy.scope.anchor_chunk`); default: the
+            run's ``anchor``, else off.
     """
 
     def __init__(
@@ -74,6 +80,8 @@ class RAEAPolicy:
         include: Any | None = None,
         exclude: Any | None = None,
         device: str = "cpu",
+        scope: str | None = None,
+        anchor: float | None = None,
     ) -> None:
         c = generator.config
         if c.retrieval and retriever is None:
@@ -98,6 +106,13 @@ class RAEAPolicy:
         self.generator, self.normalizer, self.embodiment = generator.to(self.device), normalizer, embodiment
         self.cameras, self.encoder, self.retriever = list(cameras), encoder, retriever
         self.n_action_steps, self.include, self.exclude = n, include, exclude
+        self.scope: TaskScope | None = None
+        if retriever is not None:
+            mode = scope if scope is not None else str(self.run.get("retrieval_scope", "all"))
+            self.scope = TaskScope(mode, retriever.bank, encoder.encoders["text"], include)
+        self.anchor = check_anchor(anchor if anchor is not None else self.run.get("anchor"))
+        self._anchor_scale: float | None = None
+        self.pooled_tokens = self.run.get("tokens", "spatial") == "pooled"
         hw = self.run.get("image_hw")
         self.image_hw: tuple[int, int] | None = None if hw is None else (int(hw[0]), int(hw[1]))
         self._instr_cache: dict[str, np.ndarray] = {}
@@ -115,6 +130,7 @@ class RAEAPolicy:
         self._queue: list[np.ndarray] = []
         self._last_instruction: str | None = None
         self.last_retrieved: np.ndarray | None = None
+        self.retrieved_tasks: list[str] = []  # the task of every fragment retrieved since reset
         self._step = 0  # steps since reset
         self._pooled: dict[int, np.ndarray] = {}  # step -> pooled (V, 1280) of the frames seen ("video")
 
@@ -185,6 +201,8 @@ class RAEAPolicy:
             parts = [image.encode_tokens(f[None]) for f in frames]
             pooled = np.concatenate([p for p, _ in parts])
             tokens = np.concatenate([t for _, t in parts])
+        if self.pooled_tokens:  # a run trained on each camera's pooled vector as its one token
+            tokens = pooled[:, None, :]
         return np.asarray(pooled, np.float32), np.asarray(tokens, np.float32)
 
     @torch.no_grad()
@@ -210,12 +228,34 @@ class RAEAPolicy:
             pointcloud=self._pointcloud_tokens(observation) if c.use_pointcloud else None,
             video=self._video(pooled) if c.video_frames else None,
         )
-        retrieved = self._retrieve(instr, pooled.mean(axis=0), first_frame) if c.retrieval else None
+        retrieved = None
+        if c.retrieval:
+            include = self.scope.include(observation, instruction) if self.scope is not None else self.include
+            retrieved = self._retrieve(instr, pooled.mean(axis=0), first_frame, include)
         batch = {k: v.to(self.device) for k, v in collate([sample], c, self.normalizer, retrieved).items()}
         pred = self.generator.predict(batch)[0].cpu().numpy()  # (H, 9) normalised
         _, amask = self.embodiment.pad_action(np.zeros(self.embodiment.action_dim, np.float32))
         raw = self.normalizer.denormalize("action", np.where(amask, pred, 0.0), emb)
+        if self.anchor is not None and c.retrieval:
+            raw = self._anchored(raw, pooled.mean(axis=0))
         return self.embodiment.unpad_action(raw).astype(np.float32)
+
+    def _anchored(self, raw: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        """``raw`` ``(H, 9)`` pulled toward the nearest retrieved fragment's actions (REGENT's rule), by how
+        close the observation ``obs`` (pooled, camera mean) is to the fragment's."""
+        assert self.retriever is not None and self.anchor is not None and self.last_retrieved is not None
+        nearest = int(self.last_retrieved[0])
+        if nearest < 0:
+            return raw
+        pay = self.retriever.bank.payload(np.asarray([nearest]))
+        if str(pay["embodiment"][0]) != self.embodiment.name:
+            return raw  # another robot's actions are not this robot's commands
+        if self._anchor_scale is None:
+            self._anchor_scale = distance_scale(self.retriever.bank)
+        theirs = pay["obs_vec"][0]
+        cos = float(obs @ theirs / max(float(np.linalg.norm(obs) * np.linalg.norm(theirs)), 1e-12))
+        weight = anchor_weight(1.0 - cos, self.anchor, self._anchor_scale)
+        return anchor_chunk(raw, pay["actions"][0], pay["step_mask"][0], weight)
 
     def _pointcloud_tokens(self, observation: Mapping[str, Any]) -> np.ndarray:
         cloud = observation.get("pointcloud")
@@ -259,12 +299,16 @@ class RAEAPolicy:
         ]
         return np.stack([self._pooled[int(i)] for i in past])
 
-    def _retrieve(self, instr: np.ndarray, obs: np.ndarray, first_frame: bool) -> dict[str, np.ndarray]:
+    def _retrieve(
+        self, instr: np.ndarray, obs: np.ndarray, first_frame: bool, include: Any | None
+    ) -> dict[str, np.ndarray]:
+        """The retrieved fragments' batch arrays (``include``: the retrieval filter of this step)."""
         assert self.retriever is not None
         inputs = query_inputs(self.query_mode, instr[None], obs[None], np.asarray([first_frame]))
         query = self.retriever.query_vectors(**inputs)
-        _, ids = self.retriever.retrieve(query, include=self.include, exclude=self.exclude)
+        _, ids = self.retriever.retrieve(query, include=include, exclude=self.exclude)
         self.last_retrieved = ids[0]
+        self.retrieved_tasks += [str(t) for t in self.retriever.bank.payload(ids[0][ids[0] >= 0])["task"]]
         return gather_retrieved(self.retriever.bank, ids, self.normalizer.retrieved(), self.embodiment.name)
 
     # ------------------------------------------------------------------------------------------------
@@ -288,8 +332,13 @@ class RAEAPolicy:
 
     @classmethod
     def from_pretrained(cls, folder: str | Path, **kwargs: Any) -> RAEAPolicy:
-        """Loads a saved policy from its run folder (see :meth:`from_run` for the options)."""
-        return cls.from_run(read_run_config(folder), **kwargs)
+        """Loads a saved policy from its run folder (see :meth:`from_run` for the options), after checking
+        its files against the checksums its config records (:func:`raea.run.check_run`)."""
+        from raea.run import check_run
+
+        run = read_run_config(folder)
+        check_run(run)
+        return cls.from_run(run, **kwargs)
 
     @classmethod
     def from_run(

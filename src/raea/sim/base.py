@@ -8,7 +8,8 @@ bounds) lives in that simulator's ``SuiteSpec``; collection, evaluation, reprodu
 
 "Suite" means one simulator (``metaworld``); a named list of its tasks (``r3m5``) is a *task set*.
 
-Adding a simulator: write ``raea/sim/<name>.py`` with a ``SUITE = SuiteSpec(...)`` and add one line to
+Adding a simulator: write a module or package ``raea/sim/<name>`` with a ``SUITE = SuiteSpec(...)`` (its
+``source`` equal to its ``name``) and add one line to
 :data:`REGISTRY`. The registry is a plain dict of loader functions, so importing this module loads no
 simulator.
 """
@@ -131,7 +132,7 @@ class SuiteSpec:
         instructions: ``instructions(task) -> tuple[str, ...]``, natural-language paraphrases.
         fingerprint: ``fingerprint() -> dict``, what produced its data (simulator versions), stored in
             datasets so that a resumed collection matches.
-        short_names: ``short_names(task) -> str``, a task's label in plots.
+        short_name: ``short_name(task) -> str``, a task's label in plots.
     """
 
     name: str
@@ -163,6 +164,8 @@ class SuiteSpec:
         unknown = sorted({t for ts in self.task_sets.values() for t in ts} - set(self.tasks))
         if unknown:
             raise SimError(f"suite {self.name!r}: task sets name unknown tasks {unknown}")
+        if self.source != self.name:  # runs find their suite by their demos' source
+            raise SimError(f"suite {self.name!r}: its episodes' source must be its name, got {self.source!r}")
         if self.eval_tasks not in self.task_sets:
             raise SimError(f"suite {self.name!r}: eval_tasks {self.eval_tasks!r} is not a task set")
         bad = [c for c in self.default_cameras if c not in self.cameras]

@@ -58,12 +58,18 @@ class DemoBatchSource:
         query: str = "both",
         training: bool = True,
         fragment_dropout: float = 0.0,
+        scope: str = "all",
+        instruction_dropout: float = 0.0,
     ) -> None:
         if config.retrieval and retriever is None:
             raise UserError(f"config.k={config.k} needs a retriever (a bank); pass k=0 for plain BC")
         check_query_mode(query)
-        if not 0.0 <= fragment_dropout <= 1.0:
-            raise UserError(f"fragment_dropout must be in [0, 1], got {fragment_dropout!r}")
+        for name, p in (("fragment_dropout", fragment_dropout), ("instruction_dropout", instruction_dropout)):
+            if not 0.0 <= p <= 1.0:
+                raise UserError(f"{name} must be in [0, 1], got {p!r}")
+        if scope not in ("all", "task"):
+            raise UserError(f"training retrieval scope must be 'all' or 'task', got {scope!r}")
+        self.scope, self.instruction_dropout = scope, instruction_dropout
         self.features, self.config, self.normalizer = features, config, normalizer
         self.retriever, self.seed, self.query, self.training = retriever, seed, query, training
         self.fragment_dropout = fragment_dropout
@@ -89,6 +95,7 @@ class DemoBatchSource:
                 obs = f.pooled[t].mean(axis=1)  # (n, 1280)
                 _, ids[rows] = self.retriever.retrieve(
                     query_inputs(self.query, f.instr[para[rows]], obs, t == 0),
+                    include=Filter(tasks=frozenset({f.task})) if self.scope == "task" else None,
                     exclude=Filter(episode_keys=frozenset({f.key})),
                     training=self.training,
                     rng=rng,
@@ -105,7 +112,10 @@ class DemoBatchSource:
         ret = ids[pick]
         if self.training and self.fragment_dropout > 0:
             ret = np.where(rng.random(ret.shape) < self.fragment_dropout, -1, ret)  # -1 = empty slot
-        return self._gather(pick, para[pick], ret)
+        blind = None
+        if self.training and self.instruction_dropout > 0:
+            blind = rng.random(batch_size) < self.instruction_dropout
+        return self._gather(pick, para[pick], ret, blind)
 
     def batches_in_order(self, batch_size: int) -> Iterator[dict[str, Tensor]]:
         """Every sample once, in order, with epoch 0's paraphrases and retrieval (validation)."""
@@ -114,11 +124,14 @@ class DemoBatchSource:
             pick = np.arange(lo, min(lo + batch_size, len(self.index)))
             yield self._gather(pick, para[pick], ids[pick])
 
-    def _gather(self, pick: np.ndarray, para: np.ndarray, ret_ids: np.ndarray) -> dict[str, Tensor]:
-        """The samples ``pick`` with their paraphrase indices and retrieved ids ``(len(pick), k)``."""
+    def _gather(
+        self, pick: np.ndarray, para: np.ndarray, ret_ids: np.ndarray, blind: np.ndarray | None = None
+    ) -> dict[str, Tensor]:
+        """The samples ``pick`` with their paraphrase indices and retrieved ids ``(len(pick), k)``;
+        ``blind[i]`` zeroes sample i's instruction vector."""
         c, H = self.config, self.config.chunk
         samples = []
-        for s, p in zip(pick, para, strict=True):
+        for i, (s, p) in enumerate(zip(pick, para, strict=True)):
             e, t = self.index[s]
             f = self.features[e]
             if c.use_pointcloud and f.pointcloud is None:
@@ -128,7 +141,7 @@ class DemoBatchSource:
                 Sample(
                     embodiment=f.embodiment,
                     tokens=f.tokens[t],
-                    instr=f.instr[p],
+                    instr=np.zeros_like(f.instr[p]) if blind is not None and blind[i] else f.instr[p],
                     proprio=f.proprio[t],
                     proprio_mask=f.proprio_mask,
                     pointcloud=f.pointcloud[t] if c.use_pointcloud and f.pointcloud is not None else None,
@@ -149,7 +162,7 @@ class DemoBatchSource:
 
 
 @torch.no_grad()
-def validation_mse(generator: Any, source: DemoBatchSource, batch_size: int = 64) -> dict[str, float]:
+def validation_mse(generator: Any, source: DemoBatchSource, batch_size: int = 64) -> dict[str, Any]:
     """Masked MSE of the action chunk over every sample of ``source`` (one pass, in order).
 
     ``source`` should be built with ``training=False`` (no query dropout) on held-out demonstrations; the
@@ -159,11 +172,13 @@ def validation_mse(generator: Any, source: DemoBatchSource, batch_size: int = 64
         ``val_mse``: in normalised units (those of the training loss); ``val_mse_raw``: in raw action
         units (the error times each dim's std squared), which does not blow up a dimension that is
         constant in the demos (std floored, e.g. a gripper command that is always -1), so it is the one
-        to compare methods by; ``val_samples``.
+        to compare methods by; ``val_samples``; ``val_mse_raw_by_task``: the raw error of each task's
+        samples (e.g. tasks left out of training against those trained on).
     """
     was_training = generator.training
     generator.eval()
     total, raw, count = 0.0, 0.0, 0.0
+    by_task: dict[str, list[float]] = {}
     try:
         for lo, batch in zip(
             range(0, len(source), batch_size), source.batches_in_order(batch_size), strict=True
@@ -171,12 +186,22 @@ def validation_mse(generator: Any, source: DemoBatchSource, batch_size: int = 64
             pred = generator.predict(batch)
             mask = batch[ACTION_MASK][:, None, :] & batch[ACTION_STEP_MASK][:, :, None]
             sq = (pred - batch[ACTION]) ** 2 * mask
-            embs = [source.features[e].embodiment for e in source.index[lo : lo + len(pred), 0]]
-            var = torch.from_numpy(np.stack([source.normalizer.get("action", e).std for e in embs]) ** 2)
+            feats = [source.features[e] for e in source.index[lo : lo + len(pred), 0]]
+            std = np.stack([source.normalizer.get("action", f.embodiment).std for f in feats])
+            sq_raw = sq * torch.from_numpy(std**2)[:, None, :]
             total += float(sq.sum())
-            raw += float((sq * var[:, None, :]).sum())
+            raw += float(sq_raw.sum())
             count += float(mask.sum())
+            per_sample, n_sample = sq_raw.sum(dim=(1, 2)), mask.sum(dim=(1, 2))
+            for f, v, n in zip(feats, per_sample.tolist(), n_sample.tolist(), strict=True):
+                acc = by_task.setdefault(f.task, [0.0, 0.0])
+                acc[0], acc[1] = acc[0] + v, acc[1] + n
     finally:
         generator.train(was_training)
     n = max(count, 1.0)
-    return {"val_mse": total / n, "val_mse_raw": raw / n, "val_samples": float(len(source))}
+    return {
+        "val_mse": total / n,
+        "val_mse_raw": raw / n,
+        "val_samples": float(len(source)),
+        "val_mse_raw_by_task": {t: v / max(c, 1.0) for t, (v, c) in sorted(by_task.items())},
+    }

@@ -5,15 +5,21 @@ Example::
     raea train --demos data/mw-5tasks-25 --bank banks/mw-others --out runs/raea-s0 --steps 2000
     raea train --demos data/mw-5tasks-25 --k 0 --out runs/bc-s0          # retrieval off: plain BC
     raea train --demos data/mw-5tasks-25 --bank banks/mw-others --out runs/text-s0 --query text --diversity 1
+    # a generalist: many tasks, each sample retrieving its own task's other demos, instruction often hidden
+    raea train --demos data/mw-45 --bank banks/mw-45 --out runs/gen-s0 --retrieval-scope task \
+        --instruction-dropout 0.5 --tokens pooled --d-model 128 --layers 2 --steps 20000
+    # the generalist on a new task: its demos added to the bank, then zero steps, or a brief fine-tune
+    raea train --init runs/gen-s0 --demos data/new-task-5 --bank banks/mw-45+new --out runs/gen-new --steps 0
 
 RUN ends up holding ``model.safetensors``, ``config.json`` and ``stats.json`` (loadable with
-``RAEAPolicy.from_pretrained(RUN)`` and ``raea eval --policy RUN``), ``train_summary.json``,
+``RAEAPolicy.from_pretrained(RUN)`` and ``raea eval SUITE --policy RUN``), ``train_summary.json``,
 ``checkpoints/step-*/`` (exact resume: rerun the same command) and ``tb/`` (TensorBoard scalars).
 """
 
 from __future__ import annotations
 
 import json
+import re
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -37,14 +43,16 @@ from raea.policy.configuration_raea import (
 )
 from raea.policy.modeling_raea import RAEAGenerator, param_count
 from raea.policy.persistence import bank_identity, save_generator
+from raea.policy.scope import SCOPES, check_anchor
 from raea.run import CONFIG_NAME, STATS_NAME, SUMMARY_NAME, RunConfig, write_run_config
 from raea.train.batches import DemoBatchSource
-from raea.train.features import dataset_fingerprint, demo_features, demo_normalizer
+from raea.train.features import TOKEN_MODES, dataset_fingerprint, demo_features, demo_normalizer
 from raea.train.trainer import TrainConfig, Trainer, get_preset
 from raea.train.validate import validate
 
 DEFAULT_STEPS = 2000
 DEFAULT_FRAGMENT_LENGTH = 8  # used only when there is no bank (k = 0)
+METHOD_LABEL = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,39}")
 
 
 @dataclass(frozen=True)
@@ -69,6 +77,27 @@ class TrainCmd:
         diversity: the retriever's diversity threshold (paper: 0.9); a value >= 1 turns the rule off.
         fragment_dropout: probability of emptying each retrieved fragment of a training sample
             (whole-fragment dropout; 0 = off, the paper's; not in the paper, an investigation variant).
+        retrieval_scope: which fragments a sample retrieves from: "all" (the bank, own episode excluded;
+            the paper's), "task" (only its own task's other episodes: the generalist's training; at test
+            time the observation's task) or "instruction" (trains as "task"; at test time the task whose
+            stored instruction is nearest the given one, so the task is never named). Default: the
+            --init run's, else "all".
+        tasks: comma-separated tasks of the demos to train on (default: all of them).
+        exclude_tasks: comma-separated tasks of the demos never trained on (e.g. to choose settings on
+            tasks left out).
+        instruction_dropout: probability of hiding the instruction from the main branch of a training
+            sample (its vector zeroed; 1 = the network has no instruction input at all), so the task must
+            be read from the retrieved demonstrations. The retrieval query keeps the instruction.
+        tokens: image tokens per camera: "spatial" (the encoder's 16 map tokens, 82 kB a frame to cache)
+            or "pooled" (its pooled vector as one token, 16x smaller: for many-task training).
+        init: start from the weights of this RAEA run (fine-tuning, or with --steps 0 the same network
+            with new memory): the network's shape and inputs, its normalisation statistics and its
+            cameras come from RUN, and the options that set them here are ignored.
+        anchor: REGENT's output anchoring at inference, its lambda: the predicted actions are pulled
+            toward the nearest retrieved fragment's, by exp(-lambda * d) for its distance d in units of
+            the bank's distance scale (omit: off). Training is unchanged.
+        method: the method label of the run (its evaluation cells' key; default: "raea" with
+            retrieval, "raea-noretrieval" without).
         instruction: instruction modality (paper Table 2): "text" (default), "audio" (spoken by espeak-ng,
             heard by whisper, text-encoded) or "text+audio" (both vectors, summed and normalised).
         observation: main-branch observation (paper Table 2): "image" (default), "image+pointcloud" (the
@@ -83,6 +112,7 @@ class TrainCmd:
             on evaluation rollouts.
         batch_size: samples per step.
         d_model: generator width.
+        layers: Transformer layers of each stage (main branch, retrieved-policy processor, after fusion).
         lr: overrides the preset's learning rate.
         cameras: comma-separated cameras to use (default: all of the dataset's).
         cache_dir: feature cache root (default: $RAEA_CACHE/features or ~/.cache/raea/features).
@@ -106,6 +136,14 @@ class TrainCmd:
     query: str = "both"
     diversity: float = 0.9
     fragment_dropout: float = 0.0
+    retrieval_scope: str | None = None
+    tasks: str | None = None
+    exclude_tasks: str | None = None
+    instruction_dropout: float = 0.0
+    tokens: str = "spatial"
+    init: Path | None = None
+    anchor: float | None = None
+    method: str | None = None
     instruction: str = "text"
     observation: str = "image"
     video_frames: int = DEFAULT_VIDEO_FRAMES
@@ -113,6 +151,7 @@ class TrainCmd:
     val_demos: Path | None = None
     batch_size: int = 32
     d_model: int = 64
+    layers: int = 1
     lr: float | None = None
     cameras: str | None = None
     cache_dir: Path | None = None
@@ -134,19 +173,30 @@ class TrainCmd:
             ("--video-frames", self.video_frames, 1, 64),
             ("--batch-size", self.batch_size, 1, 65_536),
             ("--d-model", self.d_model, 4, 4096),
+            ("--layers", self.layers, 1, 32),
             ("--checkpoint-every", self.checkpoint_every, 1, 10**9),
             ("--threads", self.threads, 1, 256),
-            ("--steps", self.steps if self.steps is not None else 1, 1, 10**9),
+            ("--steps", self.steps if self.steps is not None else 1, 0 if self.init else 1, 10**9),
         ):
             if not low <= value <= high:
                 raise UserError(f"{name} must be in {low}..{high}, got {value}")
         if not self.diversity >= -1.0:  # NaN fails too
             raise UserError(f"--diversity must be >= -1 (>= 1 turns the rule off), got {self.diversity}")
-        if not 0.0 <= self.fragment_dropout <= 1.0:
-            raise UserError(f"--fragment-dropout must be in [0, 1], got {self.fragment_dropout}")
+        for flag, p in (
+            ("--fragment-dropout", self.fragment_dropout),
+            ("--instruction-dropout", self.instruction_dropout),
+        ):
+            if not 0.0 <= p <= 1.0:
+                raise UserError(f"{flag} must be in [0, 1], got {p}")
+        if self.retrieval_scope is not None:
+            check_choice("--retrieval-scope", self.retrieval_scope, SCOPES)
+        check_choice("--tokens", self.tokens, TOKEN_MODES)
+        check_anchor(self.anchor)
+        if self.method is not None and not METHOD_LABEL.fullmatch(self.method):
+            raise UserError(f"--method must be 1-40 letters, digits, '-' or '_', got {self.method!r}")
         if self.lr is not None and not 0.0 < self.lr < 10.0:
             raise UserError(f"--lr must be in (0, 10), got {self.lr}")
-        for flag, path in (("--demos", self.demos), ("--val-demos", self.val_demos)):
+        for flag, path in (("--demos", self.demos), ("--val-demos", self.val_demos), ("--init", self.init)):
             if path is not None and not path.is_dir():
                 raise UserError(
                     f"{flag} {str(path)!r} {'is not a folder' if path.exists() else 'does not exist'}"
@@ -167,9 +217,69 @@ class TrainCmd:
         return self.bank is not None and self.k > 0
 
     @property
+    def scope(self) -> str:
+        """``--retrieval-scope`` (after :func:`_with_init`, which fills it from the --init run)."""
+        return self.retrieval_scope or "all"
+
+    @property
     def diversity_threshold(self) -> float | None:
         """``--diversity`` as a ``RetrieverConfig.diversity_threshold``: ``None`` (rule off) when >= 1."""
         return None if self.diversity >= 1.0 else float(self.diversity)
+
+
+INIT_FIELDS = (
+    "k",
+    "chunk",
+    "cross_attention",
+    "fusion_gate",
+    "status",
+    "query",
+    "diversity",
+    "instruction",
+    "observation",
+    "video_frames",
+    "pointcloud_bounds",
+    "d_model",
+    "layers",
+    "tokens",
+    "cameras",
+)
+"""``raea train`` options that ``--init RUN`` takes from RUN (the network's shape and inputs)."""
+
+
+@dataclass(frozen=True)
+class _Init:
+    """The run ``--init`` starts from."""
+
+    run: RunConfig
+    config: RAEAConfig
+    normalizer: Any
+
+
+def _with_init(cmd: TrainCmd) -> tuple[TrainCmd, _Init | None]:
+    """``cmd`` with the options of :data:`INIT_FIELDS` taken from its ``--init`` run, and that run."""
+    if cmd.init is None:
+        return cmd, None
+    from dataclasses import fields, replace
+
+    from raea.policy.persistence import load_generator
+    from raea.run import RunError, check_run, read_run_config
+
+    run = read_run_config(cmd.init)
+    check_run(run)
+    if run.policy_type != "raea":
+        raise RunError(f"--init {str(cmd.init)!r} holds a {run.policy_type!r} run, not a RAEA generator")
+    generator, normalizer = load_generator(run)
+    names = {f.name for f in fields(TrainCmd)}
+    train = {k: v for k, v in (run.get("train") or {}).items() if k in INIT_FIELDS and k in names}
+    train["cameras"] = ",".join(run.cameras)
+    if cmd.retrieval_scope is None:
+        train["retrieval_scope"] = run.get("retrieval_scope", "all")
+    if generator.config.retrieval and cmd.bank is None:
+        raise UserError(
+            f"--init {str(cmd.init)!r} retrieves k={generator.config.k} fragments; give --bank (its memory)"
+        )
+    return replace(cmd, **train), _Init(run, generator.config, normalizer)
 
 
 def _image_hw(dataset: Any, camera: str) -> list[int]:
@@ -183,6 +293,10 @@ def _generator_config(cmd: TrainCmd, features: list, bank: Any | None, cameras: 
     observation = parse_observation(cmd.observation)
     return RAEAConfig(
         d_model=cmd.d_model,
+        main_layers=cmd.layers,
+        retrieved_layers=cmd.layers,
+        post_layers=cmd.layers,
+        use_instruction=cmd.instruction_dropout < 1.0,
         k=cmd.k if bank is not None else 0,
         fragment_length=bank.fragment_length if bank is not None else DEFAULT_FRAGMENT_LENGTH,
         chunk=cmd.chunk,
@@ -196,6 +310,25 @@ def _generator_config(cmd: TrainCmd, features: list, bank: Any | None, cameras: 
         video_frames=cmd.video_frames if "video" in observation else 0,
         video_stride=cmd.chunk,
     )
+
+
+def _select_tasks(cmd: TrainCmd, dataset: EpisodeSource) -> set[str]:
+    """The tasks of the demos ``--tasks`` / ``--exclude-tasks`` keep (each named task must be there)."""
+    have = sorted({str(dataset.episode_meta(i)["task"]) for i in range(len(dataset))})
+    keep = set(have)
+    for flag, spec in (("--tasks", cmd.tasks), ("--exclude-tasks", cmd.exclude_tasks)):
+        if spec is None:
+            continue
+        named = {t.strip() for t in spec.split(",") if t.strip()}
+        unknown = sorted(named - set(have))
+        if unknown or not named:
+            raise UserError(
+                f"{flag} {spec!r}: {unknown or 'no task'} not in the demos, whose tasks are {have}"
+            )
+        keep = keep & named if flag == "--tasks" else keep - named
+    if not keep:
+        raise UserError(f"--tasks / --exclude-tasks leave no task of the demos {have} to train on")
+    return keep
 
 
 def _suite_of(dataset: EpisodeSource) -> str | None:
@@ -227,6 +360,9 @@ def _run_config(
         "embodiment": dataset.embodiment.to_dict(),
         "retriever": {k: v for k, v in asdict(rcfg).items() if k != "k"},
         "query": cmd.query,
+        "retrieval_scope": cmd.scope,
+        "anchor": cmd.anchor,
+        "tokens": cmd.tokens,
         "instruction": cmd.instruction,
         "observation": cmd.observation,
         "n_action_steps": cmd.chunk,
@@ -238,9 +374,16 @@ def _run_config(
 
         points = int(dataset.features[POINTCLOUD]["shape"][0])
         extra["pointcloud_bounds"] = [list(b) for b in _pointcloud_bounds(cmd, dataset)]
+    memory = sorted(set(tasks) & {str(t) for t in bank.tasks()}) if bank is not None else []
+    if memory:  # the bank holds the run's own tasks: a memory of their target demonstrations
+        extra["memory_tasks"] = memory
+    if cmd.init is not None:
+        from raea.run import policy_checksum
+
+        extra["init"] = {"path": str(cmd.init.resolve()), "policy_checksum": policy_checksum(cmd.init)}
     return RunConfig(
         "raea",
-        method="raea" if bank is not None else "raea-noretrieval",
+        method=cmd.method or ("raea" if bank is not None else "raea-noretrieval"),
         suite=_suite_of(dataset),
         cameras=tuple(cameras),
         image_size=hw[0],
@@ -285,6 +428,7 @@ def _pointcloud_bounds(cmd: TrainCmd, dataset: EpisodeSource) -> Any:
 
 RESUME_FREE = (
     "out",
+    "anchor",
     "progress",
     "threads",
     "checkpoint_every",
@@ -313,10 +457,12 @@ class _Prepared:
     retriever: Any
     source: DemoBatchSource
     run: RunConfig
+    init: _Init | None
 
 
-def _prepare(cmd: TrainCmd, encoder: Any | None) -> _Prepared:
-    """Opens the demos and the bank, caches the features and builds the batch source and the run's config."""
+def _prepare(cmd: TrainCmd, encoder: Any | None, init: _Init | None = None) -> _Prepared:
+    """Opens the demos and the bank, caches the features and builds the batch source and the run's config
+    (``cmd`` already holds ``init``'s options, :func:`_with_init`)."""
     from raea.bank import MemoryBank, Retriever, RetrieverConfig
     from raea.encoders import default_cache_dir, encoders_for
 
@@ -331,6 +477,7 @@ def _prepare(cmd: TrainCmd, encoder: Any | None) -> _Prepared:
         raise UserError(
             f"--cameras {unknown} are not in the demos {str(cmd.demos)!r}; it has {dataset.cameras}"
         )
+    keep = _select_tasks(cmd, dataset)
     bank = MemoryBank.open(cmd.bank) if cmd.retrieval and cmd.bank is not None else None
     if encoder is None:
         encoder = encoders_for(bank.manifest["encoder"] if bank is not None else None)
@@ -345,10 +492,22 @@ def _prepare(cmd: TrainCmd, encoder: Any | None) -> _Prepared:
         instruction=cmd.instruction,
         observation=observation,
         pointcloud_bounds=bounds,
+        tokens=cmd.tokens,
         progress=cmd.progress,
     )
-    config = _generator_config(cmd, features, bank, cameras)
-    normalizer = demo_normalizer(features, bank)
+    features = [f for f in features if f.task in keep]
+    if init is not None:
+        config, normalizer = init.config, init.normalizer
+        if bank is not None and bank.fragment_length != config.fragment_length:
+            raise UserError(
+                f"--bank {str(cmd.bank)!r} has fragment length {bank.fragment_length}, but the --init network "
+                f"reads fragments of {config.fragment_length} steps"
+            )
+        for emb in sorted({f.embodiment for f in features}):
+            normalizer.get("action", emb)  # the new demos' robot must be one the network knows
+    else:
+        config = _generator_config(cmd, features, bank, cameras)
+        normalizer = demo_normalizer(features, bank)
     rcfg = RetrieverConfig(k=max(config.k, 1), diversity_threshold=cmd.diversity_threshold)
     retriever = Retriever(bank, encoder, rcfg) if bank is not None else None
     source = DemoBatchSource(
@@ -359,12 +518,14 @@ def _prepare(cmd: TrainCmd, encoder: Any | None) -> _Prepared:
         seed=cmd.seed,
         query=cmd.query,
         fragment_dropout=cmd.fragment_dropout,
+        scope="all" if cmd.scope == "all" else "task",
+        instruction_dropout=cmd.instruction_dropout,
     )
     run = _run_config(cmd, dataset, cameras, features, bank, encoder, rcfg).with_updates(
         generator=config.to_dict()
     )
     return _Prepared(
-        dataset, cameras, encoder, cache, bounds, features, config, normalizer, retriever, source, run
+        dataset, cameras, encoder, cache, bounds, features, config, normalizer, retriever, source, run, init
     )
 
 
@@ -420,15 +581,26 @@ def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     device = resolve_device(cmd.device)
+    cmd, init = _with_init(cmd)
     with folder_lock(cmd.out, LOCK_NAME, "another raea train", RunError):
-        p = _prepare(cmd, encoder)
+        p = _prepare(cmd, encoder, init)
         check_resumable(cmd.out, p.run)
         t_features = time.perf_counter() - t0
         torch.manual_seed(cmd.seed)
         generator = RAEAGenerator(p.config)
+        if init is not None:
+            from raea.run import MODEL_NAME, load_state_dict_checked
+
+            load_state_dict_checked(generator, init.run.path.parent / MODEL_NAME)
+        steps = DEFAULT_STEPS if cmd.steps is None else cmd.steps
+        if steps == 0:  # the --init network as it is, with this run's memory and labels
+            save_generator(cmd.out, generator, p.normalizer, p.run)
+            summary: dict[str, Any] = {"step": 0, "samples": len(p.source), "episodes": len(p.features)}
+            write_json_atomic(cmd.out / SUMMARY_NAME, {**summary, **_validation(cmd, p, generator)})
+            return summary
         tc = TrainConfig(
             preset=cmd.preset,
-            steps=cmd.steps or DEFAULT_STEPS,
+            steps=steps,
             batch_size=cmd.batch_size,
             lr=cmd.lr,
             seed=cmd.seed,
@@ -460,7 +632,7 @@ def run_training(cmd: TrainCmd, encoder: Any | None = None) -> dict[str, Any]:
     return summary
 
 
-def _validation(cmd: TrainCmd, p: _Prepared, generator: RAEAGenerator) -> dict[str, float]:
+def _validation(cmd: TrainCmd, p: _Prepared, generator: RAEAGenerator) -> dict[str, Any]:
     """``--val-demos``: the held-out action-chunk error of the trained generator (empty without it)."""
     if cmd.val_demos is None:
         return {}
@@ -477,6 +649,8 @@ def _validation(cmd: TrainCmd, p: _Prepared, generator: RAEAGenerator) -> dict[s
         pointcloud_bounds=p.bounds,
         seed=cmd.seed,
         train_demos=p.dataset,
+        tokens=cmd.tokens,
+        scope=cmd.scope,
         progress=cmd.progress,
     )
     print(
@@ -489,8 +663,7 @@ def _validation(cmd: TrainCmd, p: _Prepared, generator: RAEAGenerator) -> dict[s
 def train(cmd: TrainCmd) -> int:
     """The ``raea train`` stage: trains, prints a short summary and where the run is; returns 0."""
     summary = run_training(cmd)
-    print(
-        json.dumps({k: summary[k] for k in ("step", "loss_ema", "samples_per_s", "total_seconds")}, indent=2)
-    )
+    shown = ("step", "loss_ema", "samples_per_s", "total_seconds")
+    print(json.dumps({k: summary[k] for k in shown if k in summary}, indent=2))
     print(f"wrote {cmd.out / 'model.safetensors'} and {cmd.out / CONFIG_NAME}")
     return 0

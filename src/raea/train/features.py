@@ -95,14 +95,29 @@ def _encode_episode(dataset: Any, i: int, encoder: Any, cameras: list[str]) -> d
     }
 
 
+TOKEN_MODES = ("spatial", "pooled")
+"""Image tokens per camera the generator sees: the encoder's spatial map (16 at 128²), or its pooled
+vector alone (1; 16x less to cache, for many-task training)."""
+
+
 def cache_features(
-    dataset: Any, encoder: Any, cameras: list[str], cache_root: Path, *, progress: bool = True
+    dataset: Any,
+    encoder: Any,
+    cameras: list[str],
+    cache_root: Path,
+    *,
+    tokens: str = "spatial",
+    progress: bool = True,
 ) -> list[EpisodeFeatures]:
     """Encodes every episode of ``dataset`` once; cached under ``cache_root/<fingerprint>-<encoder>``.
 
     Each episode is written atomically (token map first, then the ``.npz`` that marks it complete), so an
-    interrupted run resumes where it stopped.
+    interrupted run resumes where it stopped. With ``tokens="pooled"`` no token map is stored and each
+    camera's one token is its pooled vector; the pooled vectors are then memory-mapped from a ``.npy``
+    beside each ``.npz`` (10 kB a frame for two cameras), so many tasks' features need not fit in memory.
     """
+    if tokens not in TOKEN_MODES:
+        raise UserError(f"tokens must be one of {list(TOKEN_MODES)}, got {tokens!r}")
     from raea.encoders import identity_digest
 
     key = f"{dataset_fingerprint(dataset)}-{identity_digest(encoder.identity())}-{'+'.join(cameras)}"
@@ -111,20 +126,36 @@ def cache_features(
     out = []
     for i in tqdm(range(len(dataset)), desc="features", disable=not progress):
         npz, tok = folder / f"ep-{i:05d}.npz", folder / f"ep-{i:05d}.tokens.npy"
-        if not npz.is_file():
+        if not npz.is_file() or (tokens == "spatial" and not tok.is_file()):
             arrays = _encode_episode(dataset, i, encoder, cameras)
-            tmp = folder / f".ep-{i:05d}.tokens.tmp.npy"
-            np.save(tmp, arrays.pop("tokens"))
-            os.replace(tmp, tok)
+            token_map = arrays.pop("tokens")
+            if tokens == "spatial":
+                tmp = folder / f".ep-{i:05d}.tokens.tmp.npy"
+                np.save(tmp, token_map)
+                os.replace(tmp, tok)
             save_npz_atomic(npz, **arrays)
-        with np.load(npz) as z:
+        with np.load(npz, allow_pickle=False) as z:
             arrays = {name: z[name] for name in z.files}
         episode_id, task, embodiment = json.loads(str(arrays.pop("meta")))
-        tokens = np.load(tok, mmap_mode="r")
-        out.append(
-            EpisodeFeatures(episode_id, task, embodiment, tokens, **arrays, key=dataset.episode_key(i))
-        )
+        if tokens == "spatial":
+            maps = np.load(tok, mmap_mode="r")
+        else:  # the pooled vectors, memory-mapped from a plain .npy beside the .npz
+            arrays["pooled"] = _mapped(folder / f"ep-{i:05d}.pooled.npy", arrays["pooled"])
+            maps = arrays["pooled"][:, :, None, :]
+        out.append(EpisodeFeatures(episode_id, task, embodiment, maps, **arrays, key=dataset.episode_key(i)))
     return out
+
+
+def _mapped(path: Path, values: np.ndarray) -> np.ndarray:
+    """``values`` memory-mapped from ``path`` (written atomically first if missing or of another shape)."""
+    if path.is_file():
+        mapped = np.load(path, mmap_mode="r")
+        if mapped.shape == values.shape and mapped.dtype == values.dtype:
+            return mapped
+    tmp = path.with_name(f".{path.stem}.tmp.npy")
+    np.save(tmp, values)
+    os.replace(tmp, path)
+    return np.load(path, mmap_mode="r")
 
 
 def with_instruction_modality(
@@ -221,12 +252,13 @@ def demo_features(
     instruction: str = "text",
     observation: tuple[str, ...] = ("image",),
     pointcloud_bounds: Any = None,
+    tokens: str = "spatial",
     progress: bool = True,
 ) -> list[EpisodeFeatures]:
     """Every frozen-encoder feature a run needs of ``dataset``: :func:`cache_features`, then the
     instruction modality (:func:`with_instruction_modality`) and the observation modalities
     (:func:`with_observation_modality`, with ``pointcloud_bounds`` for a point cloud)."""
-    features = cache_features(dataset, encoder, cameras, cache_root, progress=progress)
+    features = cache_features(dataset, encoder, cameras, cache_root, tokens=tokens, progress=progress)
     features = with_instruction_modality(features, dataset, instruction, encoder.encoders["text"])
     return with_observation_modality(
         features,

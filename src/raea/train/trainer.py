@@ -41,8 +41,8 @@ STATE_TENSORS = "training_state.safetensors"
 CHECKSUMS = "checksums.json"
 """sha256 of every file of a checkpoint, written last: a checkpoint folder with it is complete."""
 STATE_JSON = "training_state.json"
-"""Step, optimiser hyper-parameters, scheduler, the rest of the RNG states and the loss history; written
-after :data:`STATE_TENSORS`, so a checkpoint folder with it is complete."""
+"""Step, optimiser hyper-parameters, scheduler, the rest of the RNG states and the loss history (written
+after :data:`STATE_TENSORS`; the checkpoint is complete once :data:`CHECKSUMS` follows)."""
 
 
 @dataclass(frozen=True)
@@ -62,7 +62,7 @@ PRESETS: dict[str, OptimPreset] = {
 
 
 def get_preset(name: str) -> OptimPreset:
-    """The preset called ``name``; an unknown name is a ``ValueError`` with a close match."""
+    """The preset called ``name``; an unknown name is a :class:`~raea.errors.UserError` with a close match."""
     if name not in PRESETS:
         raise UserError(
             f"unknown optimiser preset {name!r}; choose from {list(PRESETS)}.{suggest(name, PRESETS)}"

@@ -18,7 +18,7 @@ from typing import Any
 from raea.datasets import open_dataset
 from raea.errors import UserError
 from raea.policy.configuration_raea import parse_observation
-from raea.run import read_run_config
+from raea.run import check_run, read_run_config
 from raea.train.batches import DemoBatchSource, validation_mse
 from raea.train.features import demo_features
 
@@ -51,8 +51,10 @@ def validate(
     pointcloud_bounds: Any = None,
     seed: int = 0,
     train_demos: Any | None = None,
+    tokens: str = "spatial",
+    scope: str = "all",
     progress: bool = True,
-) -> dict[str, float]:
+) -> dict[str, Any]:
     """Validation metrics of a generator on ``val_demos`` (see the module docstring).
 
     Args:
@@ -62,6 +64,8 @@ def validate(
         query: the run's retrieval query mode; instruction: its instruction modality; pointcloud_bounds:
             its point-cloud workspace box; seed: picks the instruction paraphrase of each sample.
         train_demos: the training dataset, to refuse validation demos that overlap it.
+        tokens: the run's image tokens ("spatial" or "pooled"); scope: its retrieval scope (each held-out
+            sample retrieves from its own task's other episodes with "task" or "instruction").
         progress: show the feature-caching bar.
 
     Raises:
@@ -78,10 +82,18 @@ def validate(
         instruction=instruction,
         observation=parse_observation(generator.config.observation),
         pointcloud_bounds=pointcloud_bounds,
+        tokens=tokens,
         progress=progress,
     )
     source = DemoBatchSource(
-        features, generator.config, normalizer, retriever, seed=seed, query=query, training=False
+        features,
+        generator.config,
+        normalizer,
+        retriever,
+        seed=seed,
+        query=query,
+        training=False,
+        scope="all" if scope == "all" else "task",
     )
     return validation_mse(generator, source)
 
@@ -105,6 +117,7 @@ def validate_run(
         raise UserError(
             f"{run}: not a 'raea train' run (policy_type {cfg.policy_type!r}); baselines have no validation pass"
         )
+    check_run(cfg)
     policy = RAEAPolicy.from_run(cfg, encoder=encoder)
     train = open_dataset(cfg.demos_path) if cfg.demos_path is not None and cfg.demos_path.exists() else None
     return validate(
@@ -120,6 +133,8 @@ def validate_run(
         pointcloud_bounds=policy.pointcloud_bounds,
         seed=cfg.seed,
         train_demos=train,
+        tokens=str(cfg.get("tokens", "spatial")),
+        scope=str(cfg.get("retrieval_scope", "all")),
         progress=progress,
     )
 

@@ -1,0 +1,555 @@
+"""``raea reproduce metaworld-generalist``: one policy trained across many tasks, then given a new task's
+demonstrations in its memory, against per-task behaviour cloning on the same few demos.
+
+The protocol (REGENT's split of Meta-World): a generalist generator is trained across the 45 training
+tasks, each sample retrieving fragments of its own task's other episodes; the same network with
+retrieval off is the multi-task BC baseline. For each held-out task (REGENT's five, never in the
+training data) and each N, the task's N demos are added to a copy of the training bank (``bank add``),
+then every method rolls out from the same starts:
+
+- ``gen``: the generalist, the N demos in its memory, zero gradient steps, retrieving from the task's
+  memory (task filter); ``gen-instr``: the same, the task inferred from the instruction (instruction
+  similarity); ``gen-anchor``: ``gen`` with REGENT's output anchoring;
+- ``gen-ft``: the generalist briefly fine-tuned on the N demos;
+- ``mtbc``: multi-task BC, zero-shot (it never saw the demos; evaluated once, N = 0); ``mtbc-ft``:
+  fine-tuned on the N demos;
+- ``bc``: per-task BC on the N demos (the retrieval-off network of ``raea reproduce``); ``raea``:
+  per-task RAEA retrieving from the training tasks' bank (the paper's rule);
+- ``play``: retrieve-and-play, the nearest fragment of the task's memory played (deterministic: one seed).
+
+Settings are chosen on training-task validation (``--val-demos`` of the generalist, and tasks left out of
+it), never on the evaluation starts. Every stage resumes and skips finished work; runs go seed-major
+(every method at training seed 0, then 1, ...), and the report is rewritten after each seed, from the
+evaluation cells; their record is kept with the report.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from raea.errors import UserError, suggest
+from raea.sim.base import SuiteSpec, get_suite
+
+DONE = ".done"
+
+METHODS: dict[str, str] = {
+    "gen": "the generalist, the N demos in its memory, zero gradient steps (retrieval: the task filter)",
+    "gen-instr": "the same, retrieval restricted to the task inferred from the instruction",
+    "gen-anchor": "gen with REGENT's output anchoring",
+    "gen-ft": "the generalist fine-tuned on the N demos",
+    "mtbc": "multi-task BC (the generalist's network, retrieval off), zero-shot: it never saw the demos",
+    "mtbc-ft": "multi-task BC fine-tuned on the N demos",
+    "bc": "per-task BC trained on the N demos (the retrieval-off network of raea reproduce)",
+    "raea": "per-task RAEA on the N demos, retrieving from the training tasks' bank (the paper's rule)",
+    "play": "retrieve-and-play: the nearest fragment of the task's N demos, its actions played",
+}
+"""Method label -> what it is (the report's legend)."""
+
+
+@dataclass(frozen=True)
+class GeneralistPreset:
+    """The size of one generalist comparison.
+
+    Attributes:
+        train_tasks, heldout_tasks: task sets of the suite (training tasks; held-out, evaluated tasks).
+        train_episodes: demos per training task; val_episodes: validation demos per training task.
+        demos: the N of each held-out task placed in memory, one comparison each.
+        train_seeds: training seeds of every trained method.
+        rollouts: rollouts per (method, task, N, seed) cell, from the same starts for every method.
+        methods: the methods compared (keys of :data:`METHODS`).
+        gen: ``raea train`` options of the generalist and of multi-task BC (which adds ``k=0``).
+        gen_steps: the generalist's training steps; ft_steps, ft_lr: the brief fine-tune's.
+        task_steps: per-task BC / RAEA training steps.
+        anchor: the anchoring lambda of ``gen-anchor``.
+        return_steps: steps of the episode return (REGENT's 100-step Meta-World episodes).
+        max_steps: rollout step limit (``None`` = the suite's).
+        videos: rollout videos per cell.
+    """
+
+    train_tasks: str
+    heldout_tasks: str
+    train_episodes: int
+    val_episodes: int
+    demos: tuple[int, ...]
+    train_seeds: tuple[int, ...]
+    rollouts: int
+    methods: tuple[str, ...]
+    gen: Mapping[str, Any] = field(default_factory=dict)
+    gen_steps: int = 20_000
+    ft_steps: int = 300
+    ft_lr: float = 3e-4
+    task_steps: int = 1000
+    anchor: float = 10.0
+    return_steps: int = 100
+    max_steps: int | None = None
+    videos: int = 1
+
+
+GENERALIST = {
+    "tokens": "pooled",
+    "retrieval_scope": "task",
+    "instruction_dropout": 0.5,
+    "d_model": 128,
+    "layers": 2,
+    "batch_size": 64,
+    "checkpoint_every": 2000,
+}
+"""The generalist's ``raea train`` options (chosen on training-task validation, BENCHMARKS.md)."""
+
+PRESETS: dict[str, GeneralistPreset] = {
+    # one seed, N in {1, 5}, 10 rollouts: a first answer in about two hours on 2 cores
+    "quick": GeneralistPreset(
+        train_tasks="regent45",
+        heldout_tasks="regent5",
+        train_episodes=10,
+        val_episodes=1,
+        demos=(1, 5),
+        train_seeds=(0,),
+        rollouts=10,
+        methods=("gen", "gen-instr", "gen-ft", "mtbc", "bc", "play"),
+        gen=GENERALIST,
+        gen_steps=6000,
+        ft_steps=200,
+    ),
+    # the issue's protocol: N in {1, 3, 5, 10}, 3 seeds, 30 rollouts per task and seed
+    "paper": GeneralistPreset(
+        train_tasks="regent45",
+        heldout_tasks="regent5",
+        train_episodes=20,
+        val_episodes=2,
+        demos=(1, 3, 5, 10),
+        train_seeds=(0, 1, 2),
+        rollouts=30,
+        methods=tuple(METHODS),
+        gen=GENERALIST,
+    ),
+    # the test suite's end-to-end run on the toy suite
+    "smoke": GeneralistPreset(
+        train_tasks="smoke-bank",
+        heldout_tasks="smoke",
+        train_episodes=2,
+        val_episodes=1,
+        demos=(1, 2),
+        train_seeds=(0,),
+        rollouts=2,
+        methods=tuple(METHODS),
+        gen={**GENERALIST, "d_model": 32, "layers": 1, "batch_size": 8, "checkpoint_every": 10},
+        gen_steps=4,
+        ft_steps=2,
+        task_steps=2,
+        return_steps=5,
+        videos=0,
+    ),
+}
+
+
+def check_preset(name: str) -> GeneralistPreset:
+    if name not in PRESETS:
+        raise UserError(
+            f"unknown generalist preset {name!r}.{suggest(name, PRESETS)} Known: {', '.join(PRESETS)}"
+        )
+    return PRESETS[name]
+
+
+@dataclass(frozen=True)
+class Job:
+    """One policy run: a method on a held-out task with N demos (0 for zero-shot MT-BC), a seed."""
+
+    method: str
+    task: str
+    demos: int
+    seed: int
+    run: Path
+
+
+@dataclass(frozen=True)
+class Generalist:
+    """A resolved comparison: the preset on a suite, with the work folder's layout."""
+
+    suite: str
+    preset: GeneralistPreset
+    work: Path
+    workers: int = 2
+
+    @property
+    def spec(self) -> SuiteSpec:
+        return get_suite(self.suite)
+
+    @property
+    def train_tasks(self) -> tuple[str, ...]:
+        return tuple(self.spec.resolve_tasks(self.preset.train_tasks))
+
+    @property
+    def heldout(self) -> tuple[str, ...]:
+        return tuple(self.spec.resolve_tasks(self.preset.heldout_tasks))
+
+    def demos_dir(self, task: str, n: int) -> Path:
+        return self.work / "demos" / f"{task}-{n}"
+
+    def bank(self, n: int | None = None) -> Path:
+        """The training tasks' bank, or (``n``) its copy holding the held-out tasks' ``n`` demos too."""
+        return self.work / "banks" / ("train" if n is None else f"train+heldout-{n}")
+
+    def generalist(self, kind: str, seed: int) -> Path:
+        return self.work / kind / f"seed{seed}"
+
+    def jobs(self, seed: int) -> list[Job]:
+        """Every run of training seed ``seed``, N-major."""
+        out = []
+        for n in self.preset.demos:
+            for m in self.preset.methods:
+                if m == "mtbc" or (m == "play" and seed != self.preset.train_seeds[0]):
+                    continue
+                out += [
+                    Job(m, t, n, seed, self.work / "runs" / m / f"{t}-{n}-seed{seed}") for t in self.heldout
+                ]
+        if "mtbc" in self.preset.methods:
+            out += [
+                Job("mtbc", t, 0, seed, self.work / "runs" / "mtbc" / f"{t}-0-seed{seed}")
+                for t in self.heldout
+            ]
+        return out
+
+
+def _log(message: str) -> None:
+    print(f"\n[generalist] {message}", file=sys.stderr, flush=True)
+
+
+def collect(g: Generalist) -> None:
+    """The training tasks' demos and validation demos, and each held-out task's N demos (resumable)."""
+    from raea.sim.collect import CollectCmd, run_collect
+
+    spec, p = g.spec, g.preset
+    todo = [
+        (",".join(g.train_tasks), g.work / "demos" / "train", p.train_episodes, spec.seed_bases.bank),
+        (",".join(g.train_tasks), g.work / "demos" / "val", p.val_episodes, spec.seed_bases.validation),
+    ]
+    todo += [(t, g.demos_dir(t, n), n, spec.seed_bases.demos) for t in g.heldout for n in p.demos]
+    for tasks, out, episodes, seed in todo:
+        if _done(g, out).exists():
+            continue
+        _log(
+            f"collect {tasks if len(tasks) < 60 else str(tasks.count(',') + 1) + ' tasks'} x {episodes} -> {out}"
+        )
+        cmd = CollectCmd(
+            spec.name, tasks, out, episodes=episodes, seed=seed, workers=g.workers, progress=False
+        )
+        if run_collect(cmd) != 0:
+            raise UserError(f"collection into {out} gave up on some episodes; see its summary above")
+        _mark(g, out)
+
+
+def banks(g: Generalist) -> None:
+    """The training tasks' bank, then one copy per N with the held-out tasks' N demos added (atomic)."""
+    from raea.bank import add_episodes
+    from raea.bank.commands import BuildCmd, run_build
+    from raea.datasets import open_dataset
+    from raea.encoders import encoders_for
+
+    train = g.bank()
+    if not _done(g, train).exists():
+        _log(f"bank build {g.work / 'demos' / 'train'} -> {train}")
+        run_build(BuildCmd(source=(g.work / "demos" / "train",), out=train, progress=False))
+        _mark(g, train)
+    for n in g.preset.demos:
+        grown = g.bank(n)
+        if _done(g, grown).exists():
+            continue
+        _log(f"bank add the held-out tasks' {n} demos -> {grown}")
+        tmp = grown.with_name(grown.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(train, tmp)
+        from raea.bank import MemoryBank
+
+        encoder = encoders_for(MemoryBank.open(tmp).manifest["encoder"])
+        sources = [(str(g.demos_dir(t, n)), open_dataset(g.demos_dir(t, n))) for t in g.heldout]
+        add_episodes(tmp, sources, encoder, progress=False)
+        shutil.rmtree(grown, ignore_errors=True)
+        tmp.rename(grown)
+        _mark(g, grown)
+
+
+def train_generalists(g: Generalist, seed: int, threads: int | None = None) -> None:
+    """The generalist and multi-task BC of ``seed`` (resumable, like any ``raea train``)."""
+    from raea.train.commands import TrainCmd, run_training
+
+    p = g.preset
+    for kind, extra in (("gen", {}), ("mtbc", {"k": 0})):
+        if not _wanted(p.methods, kind):
+            continue
+        out = g.generalist(kind, seed)
+        if (out / DONE).exists():
+            continue
+        _log(f"train the {'generalist' if kind == 'gen' else 'multi-task BC'}, seed {seed} -> {out}")
+        options = {**p.gen, **extra, **({"threads": threads} if threads else {})}
+        cmd = TrainCmd(
+            demos=g.work / "demos" / "train",
+            out=out,
+            bank=g.bank() if kind == "gen" else None,
+            seed=seed,
+            steps=p.gen_steps,
+            val_demos=g.work / "demos" / "val",
+            method=kind,
+            progress=False,
+            **options,
+        )
+        run_training(cmd)
+        (out / DONE).write_text(_now())
+
+
+def _wanted(methods: Sequence[str], kind: str) -> bool:
+    return any(m == kind or m.startswith(kind + "-") for m in methods)
+
+
+def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
+    """Trains, fine-tunes or assembles one job's run folder, unless it is done."""
+    if (job.run / DONE).exists():
+        return
+    from raea.train.commands import TrainCmd, run_training
+
+    p, m = g.preset, job.method
+    demos = g.demos_dir(job.task, max(job.demos, min(p.demos)))
+    common: dict[str, Any] = {
+        "seed": job.seed,
+        "progress": False,
+        "method": m,
+        **({"threads": threads} if threads else {}),
+    }
+    _log(f"{m} {job.task} N={job.demos} seed {job.seed}")
+    if m == "play":
+        from raea.baselines.play import build_play
+
+        build_play(g.bank(job.demos), demos, job.run, scope="task", seed=job.seed)
+    elif m in ("gen", "gen-instr", "gen-anchor"):
+        scope = "instruction" if m == "gen-instr" else "task"
+        anchor = p.anchor if m == "gen-anchor" else None
+        init = g.generalist("gen", job.seed)
+        cmd = TrainCmd(
+            demos=demos,
+            out=job.run,
+            bank=g.bank(job.demos),
+            init=init,
+            steps=0,
+            retrieval_scope=scope,
+            anchor=anchor,
+            **common,
+        )
+        run_training(cmd)
+    elif m in ("gen-ft", "mtbc-ft", "mtbc"):
+        kind = m.split("-")[0]
+        steps = 0 if m == "mtbc" else p.ft_steps
+        options = {"instruction_dropout": p.gen.get("instruction_dropout", 0.0)} if kind == "gen" else {}
+        cmd = TrainCmd(
+            demos=demos,
+            out=job.run,
+            bank=g.bank(job.demos) if kind == "gen" else None,
+            init=g.generalist(kind, job.seed),
+            steps=steps,
+            lr=p.ft_lr,
+            retrieval_scope="task" if kind == "gen" else "all",
+            batch_size=int(p.gen.get("batch_size", 32)),
+            checkpoint_every=max(steps, 1),
+            **options,
+            **common,
+        )
+        run_training(cmd)
+    elif m in ("bc", "raea"):
+        bank = g.bank() if m == "raea" else None
+        cmd = TrainCmd(demos=demos, out=job.run, bank=bank, k=4 if bank else 0, steps=p.task_steps, **common)
+        run_training(cmd)
+    else:
+        raise UserError(f"unknown generalist method {m!r}.{suggest(m, METHODS)}")
+    _label(job)
+    (job.run / DONE).write_text(_now())
+
+
+def _label(job: Job) -> None:
+    """The evaluation cell's key in the run's config: method, demos, seed."""
+    from raea.run import read_run_config, write_run_config
+
+    cfg = read_run_config(job.run)
+    write_run_config(job.run, cfg.with_updates(method=job.method, num_demos=job.demos, seed=job.seed))
+
+
+def evaluate(g: Generalist, jobs: Sequence[Job]) -> list:
+    """Rolls every job's run out on its task from the same starts (finished cells are reused)."""
+    from raea.eval.rollout import evaluate_runs
+
+    p = g.preset
+    result = evaluate_runs(
+        [(j.run, [j.task]) for j in jobs],
+        out=g.work / "eval",
+        rollouts=p.rollouts,
+        seeds=(0,),
+        suite=g.suite,
+        videos=p.videos,
+        workers=g.workers,
+        max_steps=p.max_steps,
+        progress=False,
+        return_steps=p.return_steps,
+    )
+    return list(result.cells)
+
+
+def references(g: Generalist) -> list:
+    """The scripted expert's and a uniform random policy's cells on the same starts (for REGENT's
+    normalised return: (R - R_random) / (R_expert - R_random), per task)."""
+    from raea.run import RunConfig, write_run_config
+
+    jobs = []
+    for kind in ("expert", "random"):
+        run = g.work / "runs" / kind
+        if not (run / "config.json").is_file():
+            write_run_config(
+                run,
+                RunConfig(
+                    kind,
+                    method=kind,
+                    suite=g.suite,
+                    seed=0,
+                    extra={"action_dim": g.spec.embodiment.action_dim},
+                ),
+            )
+        jobs += [Job(kind, t, 0, 0, run) for t in g.heldout]
+    return evaluate(g, jobs)
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def _done(g: Generalist, folder: Path) -> Path:
+    """The marker of a finished dataset or bank (kept outside it, so the folder holds only its own files)."""
+    return g.work / "done" / str(folder.relative_to(g.work)).replace("/", "__")
+
+
+def _mark(g: Generalist, folder: Path) -> None:
+    marker = _done(g, folder)
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    marker.write_text(_now())
+
+
+def run(g: Generalist, report: Path, threads: int | None = None) -> Path:
+    """Every stage, seed-major; the report is rewritten after each seed. Returns the report's path."""
+    from raea.eval.reproduce.generalist_report import write_report
+    from raea.eval.reproduce.record import record_cells
+
+    g.work.mkdir(parents=True, exist_ok=True)
+    (g.work / "preset.json").write_text(json.dumps(asdict(g.preset), indent=2))
+    collect(g)
+    banks(g)
+    refs = references(g)
+    record_cells(report, refs)
+    cells: list = []
+    path = report / "REPORT.md"
+    for seed in g.preset.train_seeds:
+        train_generalists(g, seed, threads)
+        jobs = g.jobs(seed)
+        for job in jobs:
+            make_run(g, job, threads)
+        found = evaluate(g, jobs)
+        record_cells(report, found)
+        cells += found
+        path = write_report(g, cells, refs, report)
+        _log(f"seed {seed} done; report {path}")
+    return path
+
+
+def resolve(suite: str, preset: str, work: Path | None, workers: int, **overrides: Any) -> Generalist:
+    """The preset on ``suite`` with overrides (``None`` values keep the preset's)."""
+    p = check_preset(preset)
+    p = replace(p, **{k: v for k, v in overrides.items() if v is not None})
+    for m in p.methods:
+        if m not in METHODS:
+            raise UserError(
+                f"unknown generalist method {m!r}.{suggest(m, METHODS)} Known: {', '.join(METHODS)}"
+            )
+    g = Generalist(suite, p, work or Path("out") / f"reproduce-{suite}-generalist-{preset}", workers)
+    overlap = sorted(set(g.train_tasks) & set(g.heldout))
+    if overlap:
+        raise UserError(f"the held-out tasks {overlap} are also training tasks")
+    return g
+
+
+@dataclass(frozen=True)
+class GeneralistCmd:
+    """Train a generalist across many tasks, give it a new task's demos in memory, and compare it with
+    per-task BC on the same demos (``raea reproduce metaworld-generalist``).
+
+    Attributes:
+        preset: ``quick`` (one seed, N in {1, 5}, 10 rollouts), ``paper`` (N in {1, 3, 5, 10}, 3 seeds,
+            30 rollouts) or ``smoke`` (the tests' tiny run).
+        work: folder for demos, banks, runs and evaluation cells (large; not committed).
+        report: folder for the report and the record of finished cells (committed).
+        seeds: override the training seeds, e.g. ``0``.
+        demos: override the N values, e.g. ``1,5``.
+        rollouts: override rollouts per cell.
+        methods: override the methods (comma-separated).
+        workers: processes for collection and rollouts.
+        threads: torch threads of every training run (default: the trainer's).
+    """
+
+    suite: str = "metaworld"
+    preset: str = "quick"
+    work: Path | None = None
+    report: Path | None = None
+    seeds: str | None = None
+    demos: str | None = None
+    rollouts: int | None = None
+    methods: str | None = None
+    workers: int = 2
+    threads: int | None = None
+
+    def __post_init__(self) -> None:
+        get_suite(self.suite)
+        check_preset(self.preset)
+        if not 1 <= self.workers <= 64:
+            raise UserError(f"--workers must be in 1..64, got {self.workers}")
+        if self.rollouts is not None and not 1 <= self.rollouts <= 1000:
+            raise UserError(f"--rollouts must be in 1..1000, got {self.rollouts}")
+        if self.threads is not None and not 1 <= self.threads <= 256:
+            raise UserError(f"--threads must be in 1..256, got {self.threads}")
+        for flag, spec in (("--seeds", self.seeds), ("--demos", self.demos)):
+            for v in _split(spec):
+                if not v.isdigit() or int(v) > 100_000 or (flag == "--demos" and int(v) < 1):
+                    raise UserError(f"{flag} takes non-negative integers (N >= 1), got {v!r} in {spec!r}")
+        for flag, path in (("--work", self.work), ("--report", self.report)):
+            if path is not None and path.exists() and not path.is_dir():
+                raise UserError(f"{flag} {str(path)!r} exists and is not a folder")
+        self.resolved()
+
+    def resolved(self) -> Generalist:
+        return resolve(
+            self.suite,
+            self.preset,
+            self.work,
+            self.workers,
+            train_seeds=tuple(int(s) for s in _split(self.seeds)) or None,
+            demos=tuple(int(n) for n in _split(self.demos)) or None,
+            rollouts=self.rollouts,
+            methods=tuple(_split(self.methods)) or None,
+        )
+
+    @property
+    def report_dir(self) -> Path:
+        return self.report or Path("results") / f"{self.suite}-generalist-{self.preset}"
+
+
+def _split(spec: str | None) -> list[str]:
+    return [s.strip() for s in (spec or "").split(",") if s.strip()]
+
+
+def reproduce_generalist(cmd: GeneralistCmd) -> int:
+    """The ``raea reproduce SUITE-generalist`` stage: every stage, then the report's text."""
+    t0 = time.time()
+    path = run(cmd.resolved(), cmd.report_dir, cmd.threads)
+    print(path.read_text())
+    print(f"[generalist] done in {(time.time() - t0) / 60:.1f} min; report {path}", file=sys.stderr)
+    return 0

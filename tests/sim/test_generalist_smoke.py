@@ -1,0 +1,46 @@
+"""`raea reproduce SUITE-generalist` end to end on the toy suite: every stage, every method, a report."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import toy_suite
+
+from raea.cli import main
+from raea.sim.base import register_suite, unregister_suite
+
+
+@pytest.fixture
+def toy():
+    register_suite(toy_suite.SUITE)
+    yield toy_suite.SUITE
+    unregister_suite("toy")
+
+
+def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
+    work, report = tmp_path / "work", tmp_path / "report"
+    args = ["reproduce", "toy-generalist", "--preset", "smoke", "--work", str(work), "--report", str(report)]
+    assert main([*args, "--workers", "1"]) == 0
+    text = (report / "REPORT.md").read_text()
+    for method in ("gen", "gen-instr", "gen-anchor", "gen-ft", "mtbc", "mtbc-ft", "bc", "raea", "play"):
+        assert f"| {method} |" in text, method
+    assert "normalised return" in text and (report / "success_vs_n.png").is_file()
+    # the memory of N = 2 holds the held-out task's two demos on top of the training tasks'
+    manifest = json.loads((work / "banks" / "train+heldout-2" / "manifest.json").read_text())
+    assert set(manifest["tasks"]) == {"reach-left", "reach-right", "reach-up"}
+    gen = json.loads((work / "runs" / "gen" / "reach-left-2-seed0" / "config.json").read_text())
+    assert (
+        gen["num_demos"] == 2 and gen["memory_tasks"] == ["reach-left"] and gen["retrieval_scope"] == "task"
+    )
+    cells = list((report / "cells").rglob("*.json"))
+    assert len(cells) == 2 * 8 + 1 + 2  # 8 methods at each N, zero-shot MT-BC once, expert and random
+    precision = [
+        r["retrieval_precision"]
+        for p in cells
+        if "gen__" in p.name
+        for r in json.loads(p.read_text())["rollouts"]
+    ]
+    assert precision and all(v == 1.0 for v in precision)  # the task filter: only the task's memory
+    # rerunning skips every finished stage and cell
+    assert main([*args, "--workers", "1"]) == 0
