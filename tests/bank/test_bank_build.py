@@ -93,7 +93,9 @@ def test_uncommitted_leftovers_are_discarded(tmp_path):
     rows = m["vectors"]["rows"]  # a crash after appending vector rows but before the manifest commit:
     vectors_append(root / "vectors.npy", rows, np.ones((3, 64), np.float32))
     (root / "segments" / "seg-999999.parquet").write_bytes(b"partial")
-    assert any("interrupted build" in p for p in verify_bank(root, progress=False))
+    notes: list[str] = []
+    assert verify_bank(root, progress=False, notes=notes) == []  # the committed bank is intact
+    assert any("interrupted write" in n for n in notes)
     assert len(MemoryBank.open(root)) == rows  # readers see only committed rows
     out = build_bank(root, [("toy", src)], fake_encoder(), CFG, progress=False)
     assert out["counts"] == m["counts"]

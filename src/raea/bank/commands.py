@@ -263,7 +263,10 @@ def run_verify(cmd: VerifyCmd) -> int:
     """The ``raea bank verify`` command: every problem on a line; exit status 1 if there is any."""
     import sys
 
-    problems = verify_bank(cmd.bank, progress=cmd.progress)
+    notes: list[str] = []
+    problems = verify_bank(cmd.bank, progress=cmd.progress, notes=notes)
+    for n in notes:
+        print(f"note: {n}")
     for p in problems:
         print(f"problem: {p}")
     if problems:

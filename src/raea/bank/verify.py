@@ -3,6 +3,10 @@
 Every committed file is checked against the checksums the manifest recorded when it was written: the
 manifest's own checksum, each segment file, each segment's vector rows, and the index file; row counts and
 fragment ids must agree across manifest, segments, vectors and index; vectors must be finite unit rows.
+
+What an interrupted write leaves beyond the committed state (vector rows past the committed count, segment
+and index files the manifest does not name, temp files) is no problem: readers never see it and the next
+writer removes it (:class:`raea.bank.writer.BankWriter`). :func:`verify_bank` reports it as a note.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from tqdm import tqdm
 
 from raea.bank import index as vindex
 from raea.bank.manifest import (
+    SEGMENTS_DIR,
     BankError,
     read_manifest,
     sha256_rows,
@@ -59,9 +64,9 @@ def _check_segments(root: Path, m: dict, progress: bool) -> list[str]:
     return problems
 
 
-def _check_vectors(root: Path, m: dict, committed_only: bool = False) -> list[str]:
-    """Problems of the vectors file; ``committed_only`` ignores rows past the committed ones (a killed add
-    leaves them, and readers never see them)."""
+def _check_vectors(root: Path, m: dict, notes: list[str] | None = None) -> list[str]:
+    """Problems of the vectors file's committed rows. Rows past the committed ones (a killed build or add
+    leaves them; readers never see them, the next writer trims them) are noted in ``notes`` if given."""
     path = root / m["vectors"]["file"]
     rows = int(m["vectors"]["rows"])
     try:
@@ -70,9 +75,10 @@ def _check_vectors(root: Path, m: dict, committed_only: bool = False) -> list[st
     except (BankError, OSError) as e:
         return [f"{path}: {e}"]
     problems = []
-    if n != rows and not committed_only:
-        problems.append(
-            f"{path}: holds {n} rows, the manifest commits {rows} (an interrupted build? rerun it)"
+    if n > rows and notes is not None:
+        notes.append(
+            f"{path}: holds {n - rows} row(s) past the {rows} the manifest commits, left by an interrupted "
+            "write (not part of the bank; the next build or add removes them)"
         )
     if dim != m["dim"]:
         problems.append(f"{path}: dim {dim}, the manifest says {m['dim']}")
@@ -124,7 +130,7 @@ def check_files(root: Path, m: dict, full: bool = False) -> list[str]:
             stamps.record(root / seg["file"], seg["sha256"])
     vectors, digest = root / m["vectors"]["file"], m["vectors"].get("digest")
     if not digest or full or not stamps.trusted(vectors, digest):
-        bad = _check_vectors(root, m, committed_only=True)
+        bad = _check_vectors(root, m)
         problems += bad
         if not bad and digest:
             stamps.record(vectors, digest)
@@ -136,8 +142,23 @@ def check_files(root: Path, m: dict, full: bool = False) -> list[str]:
     return problems
 
 
-def verify_bank(root: str | Path, progress: bool = True) -> list[str]:
+def _leftovers(root: Path, m: dict) -> list[str]:
+    """Notes on files an interrupted write left that the manifest does not commit (see the module doc)."""
+    keep = {seg["file"] for seg in m["segments"]} | {(m.get("index") or {}).get("file")}
+    files = [*sorted(root.glob(f"{SEGMENTS_DIR}/*.parquet")), *sorted(root.glob("index-*.faiss"))]
+    files += [*sorted(root.glob(".*.tmp")), *sorted(root.glob(f"{SEGMENTS_DIR}/.*.tmp"))]
+    return [
+        f"{p}: not committed by the manifest, left by an interrupted write (the next build or add removes it)"
+        for p in files
+        if str(p.relative_to(root)) not in keep
+    ]
+
+
+def verify_bank(root: str | Path, progress: bool = True, notes: list[str] | None = None) -> list[str]:
     """All problems found in the bank at ``root`` (empty list = healthy); each names the file.
+
+    What an interrupted write left beyond the committed state is not a problem: it is appended to
+    ``notes`` when a list is given.
 
     Raises:
         BankError: ``root`` holds no bank at all (no manifest; nothing to verify).
@@ -154,9 +175,17 @@ def verify_bank(root: str | Path, progress: bool = True) -> list[str]:
         if m.get("complete")
         else [f"{root}: the bank is not complete (its build was interrupted or failed; rerun it)"]
     )
+    found: list[str] = []
     try:
-        return (
-            incomplete + _check_segments(root, m, progress) + _check_vectors(root, m) + _check_index(root, m)
+        problems = (
+            incomplete
+            + _check_segments(root, m, progress)
+            + _check_vectors(root, m, found)
+            + _check_index(root, m)
         )
-    except (KeyError, TypeError) as e:
+        found += _leftovers(root, m)
+    except (KeyError, TypeError, AttributeError) as e:
         return [f"{root / 'manifest.json'}: malformed field ({e!r})"]
+    if notes is not None:
+        notes += found
+    return problems

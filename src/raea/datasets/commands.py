@@ -72,7 +72,10 @@ def run_info(cfg: InfoCmd) -> int:
 
 def run_verify(cfg: VerifyCmd) -> int:
     """The ``raea data verify`` command: every problem on a line; exit status 1 if there is any."""
-    problems = verify_dataset(cfg.root, progress=cfg.progress)
+    notes: list[str] = []
+    problems = verify_dataset(cfg.root, progress=cfg.progress, notes=notes)
+    for n in notes:
+        print(f"note: {n}")
     for p in problems:
         print(f"problem: {p}")
     if problems:

@@ -12,6 +12,7 @@ Episode field                              LeRobot feature / column
 ``pointcloud``                             ``observation.pointcloud`` float32 [N, 3] (parquet)
 ``instructions[0]``                        the LeRobot task (``meta/tasks.parquet``)
 instructions, task, seed, id, success      ``raea/...`` columns of ``meta/episodes``
+metadata digests                           ``raea/row_sha256``, ``raea/info_sha256``, ``raea/raea_sha256``
 ``audio``                                  WAVs in ``meta/raea/audio/``, listed in ``raea/audio``
 ``embodiment``, fingerprint                ``meta/raea.json``
 =========================================  ====================================================
@@ -31,6 +32,7 @@ import pyarrow as pa
 
 from raea.datasets import format as fmt
 from raea.datasets import stats as st
+from raea.datasets.checksums import DIGEST_COLUMNS
 from raea.datasets.video import PIX_FMT, STREAM_CODEC
 from raea.schema import EmbodimentSpec, Episode
 
@@ -151,4 +153,5 @@ def meta_schema(features: Mapping[str, Any]) -> pa.Schema:
         ("raea/sha256", pa.list_(pa.string())),
         ("raea/sizes", pa.list_(pa.int64())),
     ]
+    fields += [(name, pa.string()) for name in DIGEST_COLUMNS]  # written last: see raea.datasets.checksums
     return pa.schema(fields)

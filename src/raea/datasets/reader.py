@@ -22,7 +22,7 @@ import pyarrow.parquet as pq
 
 from raea.datasets import format as fmt
 from raea.datasets.audio import read_wav
-from raea.datasets.checksums import check_files, episode_key
+from raea.datasets.checksums import check_files, check_meta, episode_key
 from raea.datasets.format import DatasetError
 from raea.datasets.video import decode_video
 from raea.schema import EmbodimentSpec, Episode, SchemaError
@@ -42,7 +42,8 @@ class LeRobotDataset:
             dims, which must say how dims map to the 9 slots).
         source: the ``source`` of a dataset without raea extras (default: the folder name).
         check: re-check the episodes' stored checksums on opening: ``"cheap"`` (default: files unchanged
-            since their last full check are trusted), ``"full"`` (hash every file) or ``"none"``.
+            since their last full check are trusted), ``"full"`` (hash every file) or ``"none"``; either
+            of the first two also checks the metadata digests (:func:`raea.datasets.checksums.check_meta`).
 
     Raises:
         DatasetError: missing or malformed metadata, an unsupported ``codebase_version``, or a file whose
@@ -89,6 +90,7 @@ class LeRobotDataset:
         self._embodiment_override = embodiment
         self.tasks: list[str] = []
         self._episodes: list[dict[str, Any]] = []
+        self._row_files: list[Path] = []
         if self.version == fmt.V30 and self._no_episodes_yet():
             pass
         elif self.version == fmt.V30:
@@ -102,6 +104,7 @@ class LeRobotDataset:
             self._episodes = sorted(
                 fmt.read_jsonl(self.root / "meta/episodes.jsonl"), key=lambda r: r["episode_index"]
             )
+            self._row_files = [self.root / "meta/episodes.jsonl"] * len(self._episodes)
         need = ["episode_index", "length"] + (
             ["data/chunk_index", "data/file_index"] if self.version == fmt.V30 else []
         )
@@ -118,7 +121,7 @@ class LeRobotDataset:
         if check not in ("cheap", "full", "none"):
             raise DatasetError(f"check must be 'cheap', 'full' or 'none', got {check!r}")
         if check != "none":
-            problems = check_files(self, full=check == "full")
+            problems = check_meta(self)[0] or check_files(self, full=check == "full")
             if problems:
                 more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
                 raise DatasetError(f"{self.root}: {problems[0]}{more}; run 'raea data verify {self.root}'")
@@ -137,6 +140,7 @@ class LeRobotDataset:
         for p in files:
             names = _schema_names(p)
             rows += fmt.read_parquet(p, columns=[c for c in names if not c.startswith("stats/")]).to_pylist()
+            self._row_files += [p] * (len(rows) - len(self._row_files))
         return rows
 
     # ----------------------------------------------------------------------------------------- access

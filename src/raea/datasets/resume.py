@@ -20,6 +20,7 @@ import pyarrow as pa
 from raea.atomic import acquire_lock, remove_temp_files
 from raea.datasets import format as fmt
 from raea.datasets import stats as st
+from raea.datasets.checksums import DIGEST_COLUMNS, ROW_SHA256, row_problem, tasks_problem
 from raea.datasets.format import DatasetError
 from raea.errors import differences
 from raea.integrity import Stamps, check_file
@@ -128,12 +129,17 @@ def load_committed(root: Path, schema: pa.Schema) -> Committed:
     stored: list[tuple[str, str, int]] = []
     n_frames = 0
     files = sorted((root / fmt.EPISODES_DIR).glob("*/*.parquet"))
-    tables = [fmt.read_parquet(p) for p in files]
+    tables = [_with_digest_columns(fmt.read_parquet(p)) for p in files]
+    rows: list[dict[str, Any]] = []
     for p, t in zip(files, tables, strict=True):
         for row in t.to_pylist():
             want = len(ids)
             if row["episode_index"] != want:
                 raise DatasetError(f"{p}: episode_index {row['episode_index']} where {want} was expected")
+            problem = row_problem(row, p, want)
+            if problem is not None:
+                raise DatasetError(f"{problem}; refusing to append")
+            rows.append(row)
             ids[row["raea/episode_id"]] = want
             ep_stats.append(st.from_columns(row))
             n_frames += int(row["length"])
@@ -153,7 +159,19 @@ def load_committed(root: Path, schema: pa.Schema) -> Committed:
             raise DatasetError(f"{files[-1]}: episode metadata does not match this writer: {e}") from e
     tasks_path = root / fmt.TASKS_PATH
     tasks = fmt.read_tasks(tasks_path) if tasks_path.exists() else []
+    if any(row.get(ROW_SHA256) is not None for row in rows):
+        problem = tasks_problem(tasks, rows, tasks_path)
+        if problem is not None:
+            raise DatasetError(f"{problem}; refusing to append")
     return Committed(ids, ep_stats, n_frames, last_meta, tasks, stored)
+
+
+def _with_digest_columns(table: pa.Table) -> pa.Table:
+    """``table`` with null digest columns added where a dataset written before them lacks them."""
+    for name in DIGEST_COLUMNS:
+        if name not in table.column_names:
+            table = table.append_column(pa.field(name, pa.string()), pa.nulls(table.num_rows, pa.string()))
+    return table
 
 
 def check_committed(root: Path, committed: Committed, stamps: Stamps) -> None:

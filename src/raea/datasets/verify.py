@@ -2,11 +2,15 @@
 
 Every episode is loaded in full (data parquet, every video frame, audio), and the metadata is checked
 against the files: totals in ``meta/info.json``, global frame indices, task indices, and files that
-no episode references (e.g. left by a killed writer; LeRobot's own reader would load them).
+no episode references (e.g. left by a killed writer; LeRobot's own reader would load them). The metadata
+digests the writer records (:func:`raea.datasets.checksums.check_meta`: episode rows, what readers take
+from ``meta/info.json`` and ``meta/raea.json``, the task list) are checked, and ``meta/stats.json`` must
+parse (LeRobot's loader reads it).
 """
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +20,7 @@ import pyarrow.compute as pc
 from tqdm import tqdm
 
 from raea.datasets import format as fmt
-from raea.datasets.checksums import check_files
+from raea.datasets.checksums import check_files, check_meta
 from raea.datasets.format import DatasetError
 from raea.datasets.reader import LeRobotDataset
 from raea.schema import MAX_DIM, EmbodimentSpec
@@ -40,8 +44,11 @@ def summary(ds: Any) -> dict[str, Any]:
     }
 
 
-def verify_dataset(root: str | Path, progress: bool = True) -> list[str]:
+def verify_dataset(root: str | Path, progress: bool = True, notes: list[str] | None = None) -> list[str]:
     """Checks every file of the dataset at ``root``; returns the problems found (empty: all good).
+
+    What verify cannot check is no problem: it is appended to ``notes`` when a list is given (e.g. a
+    dataset written before raea recorded metadata digests), else printed to stderr as ``note: ...``.
 
     Raises:
         DatasetError: ``root`` is not a folder holding a dataset at all (nothing to verify).
@@ -59,7 +66,22 @@ def verify_dataset(root: str | Path, progress: bool = True) -> list[str]:
             ds = LeRobotDataset(root, embodiment=_keep_first_slots(ds), check="none")
     except DatasetError as e:
         return [str(e)]
-    problems = _check_totals(ds) + check_files(ds, full=True, progress=progress)
+    meta_problems, unrecorded = check_meta(ds)
+    found = []
+    if unrecorded:
+        why = "written before raea recorded them" if ds.raea is not None else "not written by raea"
+        also = "" if unrecorded < len(ds) else ", and what readers take from the other meta files,"
+        found.append(
+            f"{ds.root / fmt.EPISODES_DIR}: {unrecorded} of {len(ds)} episode rows record no metadata digests "
+            f"({why}): those rows{also} cannot be checked against them"
+        )
+    if notes is not None:
+        notes += found
+    else:
+        for note in found:
+            print(f"note: {note}", file=sys.stderr)
+    problems = meta_problems + _check_totals(ds) + _check_stats(ds)
+    problems += check_files(ds, full=True, progress=progress)
     referenced: set[Path] = set()
     start = 0
     for i in tqdm(range(len(ds)), desc="verify", unit="episode", disable=not progress):
@@ -107,6 +129,22 @@ def _check_totals(ds: LeRobotDataset) -> list[str]:
         if key in ds.info and ds.info[key] != value:
             out.append(f"{info_path}: {key} is {ds.info[key]} but the metadata holds {value}")
     return out
+
+
+def _check_stats(ds: LeRobotDataset) -> list[str]:
+    """``meta/stats.json`` must be a JSON object (raea never reads it; LeRobot's loader does)."""
+    path = ds.root / fmt.STATS_PATH
+    if not path.is_file():
+        if ds.raea is not None and ds.version == fmt.V30 and len(ds):
+            return [f"{path}: missing (reopening the dataset with LeRobotWriter and closing it rewrites it)"]
+        return []
+    try:
+        data = fmt.read_json(path)
+    except DatasetError as e:
+        return [f"{e} (reopening the dataset with LeRobotWriter and closing it rewrites it)"]
+    if not isinstance(data, dict):
+        return [f"{path}: not a JSON object of per-feature statistics (corrupt)"]
+    return []
 
 
 def _check_frames(table: pa.Table, path: Path, i: int, start: int, n_tasks: int) -> list[str]:

@@ -9,7 +9,8 @@ Crash safety: :meth:`LeRobotWriter.add_episode` writes every new file, including
 the current ``meta/episodes`` file, under a hidden temp name (``.NAME.XXXX.tmp``, which LeRobot's
 globs ignore) and fsyncs it; then it renames the data, video and audio files into place and, last,
 the ``meta/episodes`` file. That rename is the commit point: an episode is in the dataset iff its
-row is. ``meta/tasks.parquet`` (new tasks only) is written before, ``meta/info.json`` and
+row is. The row records its files' checksums and the digests of its own fields and of the metadata
+readers use (:mod:`raea.datasets.checksums`), so the commit also protects the metadata. ``meta/tasks.parquet`` (new tasks only) is written before, ``meta/info.json`` and
 ``meta/stats.json`` after the commit. A process killed at any moment leaves a dataset that raea reads
 correctly; reopening it with a writer repairs what the kill left behind (temp files, files of an
 uncommitted episode if it died between the renames, a trailing unused task, stale totals in
@@ -39,6 +40,7 @@ from raea.datasets import resume
 from raea.datasets import stats as st
 from raea.datasets.audio import write_wav
 from raea.datasets.checks import DatasetSpec, check_fits
+from raea.datasets.checksums import INFO_SHA256, RAEA_SHA256, ROW_SHA256, info_digest, raea_digest, row_digest
 from raea.datasets.format import DatasetError
 from raea.datasets.layout import EPISODES_PER_META_FILE, build_features, data_table, meta_schema
 from raea.datasets.video import encode_video
@@ -118,6 +120,10 @@ class LeRobotWriter:
         self._schema = meta_schema(self.features)
         self._raea = self._raea_meta(fingerprint)
         self._info = fmt.empty_info(self.features, self.fps, robot_type)
+        self._digests = {  # of the metadata as it is written (and read back) as JSON
+            INFO_SHA256: info_digest(json.loads(json.dumps(self._info))),
+            RAEA_SHA256: raea_digest(json.loads(json.dumps(self._raea))),
+        }
         self._tasks: list[str] = []
         self._ids: dict[str, int] = {}
         self._ep_stats: list[dict[str, st.Stats]] = []
@@ -333,6 +339,9 @@ class LeRobotWriter:
         index = int(row["episode_index"])
         m_chunk, m_file = fmt.chunk_file(index // EPISODES_PER_META_FILE)
         row = {**row, "meta/episodes/chunk_index": m_chunk, "meta/episodes/file_index": m_file}
+        row.update(self._digests)
+        typed = pa.Table.from_pylist([row], schema=self._schema).to_pylist()[0]  # as a reader gets it
+        row[ROW_SHA256] = row_digest(typed)
         new = pa.Table.from_pylist([row], schema=self._schema)
         table = pa.concat_tables([self._last_meta, new]) if index % EPISODES_PER_META_FILE else new
         final = self.root / fmt.EPISODES_PATH.format(chunk_index=m_chunk, file_index=m_file)

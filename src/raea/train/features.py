@@ -6,6 +6,11 @@ instruction vectors per paraphrase, padded actions and proprio) into ``cache_roo
 per atomic write, so an interrupted run resumes; the instruction modality (paper Table 2: text, audio,
 text+audio) and the observation modalities (point cloud) are added on top. :func:`demo_normalizer` gives
 the run's normalisation statistics.
+
+Each cache entry ends with a small sums sidecar (``ep-NNNNN.sums.json``: size and sha256 of its files,
+written last, atomically): an entry whose files do not match it, or that does not load with the episode's
+shapes, is re-encoded, never used. Unchanged files are not hashed again (:class:`raea.integrity.Stamps`).
+An entry written before sidecars existed is checked by loading it and then gets its sidecar.
 """
 
 from __future__ import annotations
@@ -13,16 +18,19 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
-from raea.atomic import save_npz_atomic
+from raea.atomic import save_npz_atomic, write_json_atomic
 from raea.errors import UserError
+from raea.integrity import Stamps, check_file, sha256_file
 from raea.policy.normalize import Normalizer, compute_normalizer
+from raea.schema import MAX_DIM, EmbodimentSpec, SchemaError
 
 
 @dataclass
@@ -111,10 +119,11 @@ def cache_features(
 ) -> list[EpisodeFeatures]:
     """Encodes every episode of ``dataset`` once; cached under ``cache_root/<fingerprint>-<encoder>``.
 
-    Each episode is written atomically (token map first, then the ``.npz`` that marks it complete), so an
-    interrupted run resumes where it stopped. With ``tokens="pooled"`` no token map is stored and each
-    camera's one token is its pooled vector; the pooled vectors are then memory-mapped from a ``.npy``
-    beside each ``.npz`` (10 kB a frame for two cameras), so many tasks' features need not fit in memory.
+    Each episode is written atomically (token map first, then the ``.npz``, then the sums sidecar that
+    commits the entry), so an interrupted run resumes where it stopped; a damaged entry is re-encoded (see
+    the module docstring). With ``tokens="pooled"`` no token map is stored and each camera's one token is
+    its pooled vector; the pooled vectors are then memory-mapped from a ``.npy`` beside each ``.npz`` (10 kB
+    a frame for two cameras), so many tasks' features need not fit in memory.
     """
     if tokens not in TOKEN_MODES:
         raise UserError(f"tokens must be one of {list(TOKEN_MODES)}, got {tokens!r}")
@@ -123,35 +132,251 @@ def cache_features(
     key = f"{dataset_fingerprint(dataset)}-{identity_digest(encoder.identity())}-{'+'.join(cameras)}"
     folder = Path(cache_root) / key
     folder.mkdir(parents=True, exist_ok=True)
+    stamps, saved = Stamps(folder), time.monotonic()
     out = []
     for i in tqdm(range(len(dataset)), desc="features", disable=not progress):
-        npz, tok = folder / f"ep-{i:05d}.npz", folder / f"ep-{i:05d}.tokens.npy"
-        if not npz.is_file() or (tokens == "spatial" and not tok.is_file()):
-            arrays = _encode_episode(dataset, i, encoder, cameras)
-            token_map = arrays.pop("tokens")
-            if tokens == "spatial":
-                tmp = folder / f".ep-{i:05d}.tokens.tmp.npy"
-                np.save(tmp, token_map)
-                os.replace(tmp, tok)
-            save_npz_atomic(npz, **arrays)
-        with np.load(npz, allow_pickle=False) as z:
-            arrays = {name: z[name] for name in z.files}
+        entry = _Entry.at(folder, i)
+        arrays = _load_entry(entry, tokens, _expected(dataset, i, cameras), stamps)
+        if arrays is None:  # missing, interrupted or damaged: (re-)encode it
+            _write_entry(entry, _encode_episode(dataset, i, encoder, cameras), tokens, stamps)
+            with np.load(entry.npz, allow_pickle=False) as z:
+                arrays = {name: z[name] for name in z.files}
         episode_id, task, embodiment = json.loads(str(arrays.pop("meta")))
         if tokens == "spatial":
-            maps = np.load(tok, mmap_mode="r")
+            maps = np.load(entry.tokens, mmap_mode="r")
         else:  # the pooled vectors, memory-mapped from a plain .npy beside the .npz
-            arrays["pooled"] = _mapped(folder / f"ep-{i:05d}.pooled.npy", arrays["pooled"])
+            arrays["pooled"] = _pooled_map(entry, arrays["pooled"], stamps)
             maps = arrays["pooled"][:, :, None, :]
+        entry.save_sums()
         out.append(EpisodeFeatures(episode_id, task, embodiment, maps, **arrays, key=dataset.episode_key(i)))
+        if time.monotonic() - saved > 30:  # a long first pass keeps what it has hashed if it is killed
+            stamps.save()
+            saved = time.monotonic()
+    stamps.save()
     return out
 
 
+SUMS_SUFFIX = ".sums.json"
+"""A feature cache entry's sidecar: ``{"files": {name: [size, sha256]}}`` of its files, written last."""
+
+_NPZ_KEYS = frozenset({"pooled", "instr", "actions", "action_mask", "proprio", "proprio_mask", "meta"})
+
+
+@dataclass
+class _Entry:
+    """Episode ``i``'s files in a feature cache folder, and its sums (file name -> ``[size, sha256]``)."""
+
+    npz: Path
+    tokens: Path
+    pooled: Path
+    sums_path: Path
+    sums: dict[str, list] = field(default_factory=dict)
+    changed: bool = False
+
+    @classmethod
+    def at(cls, folder: Path, i: int) -> _Entry:
+        stem = f"ep-{i:05d}"
+        return cls(
+            folder / f"{stem}.npz",
+            folder / f"{stem}.tokens.npy",
+            folder / f"{stem}.pooled.npy",
+            folder / f"{stem}{SUMS_SUFFIX}",
+        )
+
+    def record(self, path: Path, stamps: Stamps, sha: str | None = None) -> None:
+        """Notes ``path``'s size and sha256 (hashing it unless ``sha`` is given) in the sums."""
+        sha = sha if sha is not None else sha256_file(path)
+        self.sums[path.name] = [path.stat().st_size, sha]
+        stamps.record(path, sha)
+        self.changed = True
+
+    def save_sums(self) -> None:
+        """Writes the sidecar if the sums changed (best effort: an unwritable cache is still read)."""
+        if not self.changed:
+            return
+        try:
+            write_json_atomic(self.sums_path, {"files": self.sums}, indent=1, fsync=False)
+            self.changed = False
+        except OSError:
+            pass
+
+
+def _read_sums(path: Path) -> dict[str, list] | None:
+    """A sidecar's records: ``{}`` when there is none (an entry written before sidecars), ``None`` when it
+    is damaged."""
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        return {}
+    except (OSError, ValueError):
+        return None
+    files = data.get("files") if isinstance(data, dict) else None
+    if not isinstance(files, dict) or not all(
+        isinstance(v, list) and len(v) == 2 and isinstance(v[0], int) and isinstance(v[1], str)
+        for v in files.values()
+    ):
+        return None
+    return dict(files)
+
+
+@dataclass(frozen=True)
+class _Expected:
+    """What episode ``i``'s cached arrays must look like (``None``: not known from the dataset)."""
+
+    length: int | None
+    cameras: int
+    instructions: int | None
+    ids: tuple[str, str, str] | None
+    masks: tuple[np.ndarray, np.ndarray] | None
+
+    def fits(self, a: dict[str, np.ndarray], token_map: tuple[tuple[int, ...], np.dtype] | None) -> bool:
+        """Whether the ``.npz`` arrays ``a`` (and the token map's shape and dtype) are the episode's."""
+        if set(a) != _NPZ_KEYS or a["meta"].ndim != 0 or a["meta"].dtype.kind != "U":
+            return False
+        ids = json.loads(str(a["meta"]))
+        if not (isinstance(ids, list) and len(ids) == 3 and all(isinstance(x, str) for x in ids)):
+            return False
+        if self.ids is not None and tuple(ids) != self.ids:
+            return False
+        T = self.length if self.length is not None else len(a["actions"])
+        pooled, instr = a["pooled"], a["instr"]
+        if pooled.dtype != np.float32 or pooled.ndim != 3 or pooled.shape[:2] != (T, self.cameras):
+            return False
+        if instr.dtype != np.float32 or instr.ndim != 2:
+            return False
+        if self.instructions is not None and len(instr) != self.instructions:
+            return False
+        for name in ("actions", "proprio"):
+            if a[name].dtype != np.float32 or a[name].shape != (T, MAX_DIM):
+                return False
+        for name, want in zip(("action_mask", "proprio_mask"), self.masks or (None, None), strict=True):
+            if a[name].dtype != np.bool_ or a[name].shape != (MAX_DIM,):
+                return False
+            if want is not None and not np.array_equal(a[name], want):
+                return False
+        if token_map is not None:
+            shape, dtype = token_map
+            if dtype != np.float16 or len(shape) != 4 or shape[:2] != (T, self.cameras):
+                return False
+            if shape[3] != pooled.shape[2]:
+                return False
+        return True
+
+
+def _expected(dataset: Any, i: int, cameras: list[str]) -> _Expected:
+    """Episode ``i``'s expected cache shapes, from its metadata alone (as :func:`_encode_episode` and the
+    reader's ``load_episode`` use it)."""
+    try:
+        meta = dataset.episode_meta(i)
+    except Exception:  # noqa: BLE001 - a source without metadata: check the shapes only
+        return _Expected(None, len(cameras), None, None, None)
+    emb = meta.get("embodiment")
+    masks = ids = None
+    if isinstance(emb, EmbodimentSpec):
+        try:
+            masks = (
+                emb.pad_action(np.zeros((1, emb.action_dim), np.float32))[1],
+                emb.pad_proprio(np.zeros((1, emb.proprio_dim), np.float32))[1],
+            )
+        except SchemaError:
+            masks = None
+        if isinstance(meta.get("episode_id"), str) and isinstance(meta.get("task"), str):
+            ids = (meta["episode_id"], meta["task"], emb.name)
+    length = meta.get("length")
+    texts = meta.get("instructions")
+    return _Expected(
+        int(length) if isinstance(length, int | np.integer) else None,
+        len(cameras),
+        (len(texts) or 1) if isinstance(texts, list) else None,
+        ids,
+        masks,
+    )
+
+
+def _load_entry(
+    entry: _Entry, tokens: str, expect: _Expected, stamps: Stamps
+) -> dict[str, np.ndarray] | None:
+    """The ``.npz`` arrays of a sound cache entry, or ``None`` when it is missing or damaged.
+
+    Sound: every file the mode needs that the sidecar records matches its size and sha256, and the arrays
+    have the episode's shapes. A needed file the sidecar does not record (an entry written before
+    sidecars) is accepted if it loads with the right shapes, and then recorded.
+    """
+    sums = _read_sums(entry.sums_path)
+    if sums is None:
+        return None
+    entry.sums = sums
+    files = [entry.npz] + ([entry.tokens] if tokens == "spatial" else [])
+    try:
+        for path in files:
+            record = sums.get(path.name)
+            if record is None and not path.is_file():
+                return None
+            if record is not None and check_file(path, record[1], size=record[0], stamps=stamps):
+                return None
+        with np.load(entry.npz, allow_pickle=False) as z:
+            arrays = {name: z[name] for name in z.files}
+        token_map = None
+        if tokens == "spatial":
+            mapped = np.load(entry.tokens, mmap_mode="r")
+            token_map = (tuple(mapped.shape), mapped.dtype)
+            del mapped
+        if not expect.fits(arrays, token_map):
+            return None
+        for path in files:
+            if path.name not in sums:
+                entry.record(path, stamps)
+    except Exception:  # noqa: BLE001 - whatever an unreadable entry raises, it is re-encoded
+        return None
+    return arrays
+
+
+def _write_entry(entry: _Entry, arrays: dict[str, np.ndarray], tokens: str, stamps: Stamps) -> None:
+    """Writes a freshly encoded entry: token map, ``.npz``; the caller then writes the sums, last.
+
+    Until then the old sidecar (if any) still describes the old files, so an entry cut off here is
+    re-encoded, not trusted. An existing token map is rewritten too in ``"pooled"`` mode, never left stale.
+    """
+    token_map = arrays.pop("tokens")
+    entry.sums, entry.changed = {}, True
+    if tokens == "spatial" or entry.tokens.exists():
+        tmp = entry.tokens.with_name(f".{entry.tokens.stem}.tmp.npy")
+        np.save(tmp, token_map)
+        os.replace(tmp, entry.tokens)
+        entry.record(entry.tokens, stamps)
+    save_npz_atomic(entry.npz, **arrays)
+    entry.record(entry.npz, stamps)
+
+
+def _pooled_map(entry: _Entry, values: np.ndarray, stamps: Stamps) -> np.ndarray:
+    """The entry's pooled vectors memory-mapped from its ``.pooled.npy``: trusted if the sidecar records it
+    and it matches, else checked against (or rewritten from) the verified ``.npz``'s ``values``."""
+    record = entry.sums.get(entry.pooled.name)
+    if record is not None and not check_file(entry.pooled, record[1], size=record[0], stamps=stamps):
+        try:
+            mapped = np.load(entry.pooled, mmap_mode="r")
+            if mapped.shape == values.shape and mapped.dtype == values.dtype:
+                return mapped
+        except (OSError, ValueError):
+            pass
+    mapped = _mapped(entry.pooled, values)
+    entry.record(entry.pooled, stamps)
+    return mapped
+
+
 def _mapped(path: Path, values: np.ndarray) -> np.ndarray:
-    """``values`` memory-mapped from ``path`` (written atomically first if missing or of another shape)."""
-    if path.is_file():
+    """``values`` memory-mapped from ``path`` (written atomically first unless it holds exactly them)."""
+    try:
         mapped = np.load(path, mmap_mode="r")
-        if mapped.shape == values.shape and mapped.dtype == values.dtype:
+        if (
+            mapped.shape == values.shape
+            and mapped.dtype == values.dtype
+            and np.array_equal(mapped, values, equal_nan=True)
+        ):
             return mapped
+        del mapped
+    except (OSError, ValueError):  # missing, or not a readable .npy
+        pass
     tmp = path.with_name(f".{path.stem}.tmp.npy")
     np.save(tmp, values)
     os.replace(tmp, path)

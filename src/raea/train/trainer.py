@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import shutil
 import tempfile
 import time
@@ -31,7 +32,7 @@ from safetensors.torch import save_file
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from raea.atomic import write_text_atomic
+from raea.atomic import TEMP_SUFFIX, write_text_atomic
 from raea.errors import UserError, suggest
 from raea.integrity import sha256_file
 from raea.run import CHECKPOINTS_DIR, MODEL_NAME, RunError, load_state_dict_checked, read_safetensors
@@ -168,7 +169,9 @@ class Trainer:
         model: the generator (``forward(batch) -> (loss, info)``).
         source: the batches.
         config: run settings.
-        run_dir: checkpoints and TensorBoard logs go here; an existing checkpoint is resumed.
+        run_dir: checkpoints and TensorBoard logs go here; an existing checkpoint is resumed, and the
+            temporary checkpoint folders a killed run left are removed (one trainer per run folder: the
+            ``raea train`` command holds the folder's lock).
         write_extra: called with each checkpoint folder to add files (config.json, stats) to it.
         tensorboard: write TensorBoard scalars to ``run_dir/tb``.
         """
@@ -185,6 +188,7 @@ class Trainer:
         )
         self.step = 0
         self.history: list[float] = []
+        remove_temp_checkpoints(self.run_dir)
         latest = latest_checkpoint(self.run_dir)
         if latest is not None:
             self.load_checkpoint(latest)
@@ -364,11 +368,19 @@ def _training_state(trainer: Trainer) -> tuple[dict[str, torch.Tensor], dict]:
 def _check_checkpoint(folder: Path) -> None:
     """Refuses a checkpoint whose files do not match the checksums it was written with."""
     try:
-        sums = json.loads((folder / CHECKSUMS).read_text())
-    except (OSError, json.JSONDecodeError) as e:
+        sums = json.loads((folder / CHECKSUMS).read_bytes().decode("utf-8"))
+    except (OSError, ValueError) as e:  # ValueError: not UTF-8 or not JSON
         raise RunError(
-            f"checkpoint {folder}: unreadable {CHECKSUMS} ({e}); delete the checkpoint to restart"
+            f"checkpoint {folder}: unreadable {CHECKSUMS} ({type(e).__name__}: {e}); delete the checkpoint "
+            "to restart"
         ) from e
+    if not isinstance(sums, dict) or not all(
+        isinstance(k, str) and isinstance(v, str) and Path(k).name == k for k, v in sums.items()
+    ):
+        raise RunError(
+            f"checkpoint {folder}: {CHECKSUMS} is not a map of file names to sha256 (corrupt); delete the "
+            "checkpoint to restart"
+        )
     for name, sha in sums.items():
         if not (folder / name).is_file() or sha256_file(folder / name) != sha:
             raise RunError(
@@ -376,16 +388,44 @@ def _check_checkpoint(folder: Path) -> None:
             )
 
 
+_STEP_FOLDER = re.compile(r"step-[0-9]+")
+"""The name of a checkpoint folder (``step-XXXXXXXX``); ``latest`` must hold one."""
+
+
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    """The newest complete checkpoint folder of ``run_dir`` (one with its checksums), or ``None``."""
+    """The newest complete checkpoint folder of ``run_dir`` (one with its checksums), or ``None``.
+
+    ``checkpoints/latest`` names it; a pointer that is unreadable, damaged or names no complete checkpoint
+    is ignored and the newest complete ``step-*`` folder is taken instead.
+    """
     root = Path(run_dir) / CHECKPOINTS_DIR
     pointer = root / "latest"
-    if pointer.is_file():
-        folder = root / pointer.read_text().strip()
-        if (folder / CHECKSUMS).is_file():
-            return folder
+    try:
+        name = pointer.read_bytes().decode("utf-8").strip() if pointer.is_file() else ""
+    except (OSError, UnicodeDecodeError):
+        name = ""
+    if _STEP_FOLDER.fullmatch(name) and (root / name / CHECKSUMS).is_file():
+        return root / name
     folders = sorted(p for p in root.glob("step-*") if (p / CHECKSUMS).is_file())
     return folders[-1] if folders else None
+
+
+def remove_temp_checkpoints(run_dir: str | Path) -> list[Path]:
+    """Deletes what a killed :meth:`Trainer.save_checkpoint` left in ``run_dir/checkpoints``: its temporary
+    folders (``.tmp-*``, partial checkpoints no one reads) and temp files (``.*.tmp``, e.g. of ``latest``);
+    returns them. Only for the one process that trains in the run folder (it holds the folder's lock)."""
+    root = Path(run_dir) / CHECKPOINTS_DIR
+    if not root.is_dir():
+        return []
+    removed = []
+    for p in sorted(root.iterdir()):
+        if p.name.startswith(".tmp-") and p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p)
+        elif p.name.startswith(".") and p.name.endswith(TEMP_SUFFIX) and p.is_file():
+            p.unlink(missing_ok=True)
+            removed.append(p)
+    return removed
 
 
 def seed_everything(seed: int) -> None:
