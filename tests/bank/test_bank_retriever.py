@@ -146,3 +146,30 @@ def test_config_validation():
         RetrieverConfig(k=0)
     with pytest.raises(TypeError, match="single string"):
         Filter(tasks="hammer-v3")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("threshold", [0.9, 0.5, None])
+def test_a_small_filtered_set_gives_the_general_paths_results(bank, monkeypatch, threshold):
+    """The task filter's one-pass path (every allowed fragment scored at once) returns what the general
+    re-fetching path returns."""
+    import raea.bank.retriever as retriever_mod
+
+    mb, enc = bank, fake_encoder()
+    r = Retriever(mb, enc, RetrieverConfig(k=3, diversity_threshold=threshold, overfetch=1))
+    q = np.random.default_rng(1).standard_normal((12, mb.dim)).astype(np.float32)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    task = sorted(mb.tasks())[0]
+    include, exclude = (
+        Filter(tasks=frozenset({task})),
+        Filter(episodes=frozenset({mb.column("episode_id")[0]})),
+    )
+    fast = r.retrieve(q, include=include, exclude=exclude)
+    monkeypatch.setattr(retriever_mod, "SMALL_SUBSET", -1)
+    slow = r.retrieve(q, include=include, exclude=exclude)
+    np.testing.assert_allclose(fast[0], slow[0], rtol=1e-5)  # the same ranking (tied ids may differ)
+    assert (fast[1] == slow[1]).mean() > 0.9
+    got = fast[1] >= 0
+    np.testing.assert_allclose(
+        np.sum(mb.vectors_of(fast[1]) * q[:, None], axis=2)[got], fast[0][got], rtol=1e-5
+    )
+    assert (fast[1] >= 0).any() and set(mb.payload(fast[1][fast[1] >= 0])["task"]) == {task}

@@ -36,6 +36,9 @@ from raea.bank.store import MemoryBank
 QUERY_KEYS = ("instr_vec", "obs_vec")
 MAX_K = 1024
 """The most fragments one query may ask for (a bigger k is a mistake, and costs memory and time)."""
+SMALL_SUBSET = 4096
+"""A filtered retrieval whose allowed set has at most this many fragments scores them all at once (the
+task filter of a generalist; same results as the general path, without its re-fetching)."""
 
 
 @dataclass(frozen=True)
@@ -201,6 +204,9 @@ class Retriever:
         k, thr = self.config.k, self.config.diversity_threshold
         out_s = np.full((len(q), k), EMPTY_SCORE, np.float32)
         out_i = np.full((len(q), k), -1, np.int64)
+        mask = self.bank.allowed(include, exclude)
+        if mask is not None and int(mask.sum()) <= SMALL_SUBSET:
+            return self._retrieve_subset(q, np.flatnonzero(mask), out_s, out_i)
         todo = np.arange(len(q))
         fetch = k if thr is None else k * self.config.overfetch
         while len(todo):
@@ -215,4 +221,21 @@ class Retriever:
                 if len(pos) < k and not exhausted:
                     again.append(b)
             todo, fetch = np.asarray(again, dtype=np.int64), fetch * 4
+        return out_s, out_i
+
+    def _retrieve_subset(
+        self, q: np.ndarray, rows: np.ndarray, out_s: np.ndarray, out_i: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`retrieve` over a small allowed set (e.g. one task's fragments): every allowed row is
+        scored once and the diversity rule walks each query's full ranking (no re-fetching)."""
+        if not len(rows):
+            return out_s, out_i
+        vecs = np.asarray(self.bank.vectors[rows], np.float32)  # (n, dim)
+        scores = q @ vecs.T  # (B, n)
+        order = np.argsort(-scores, axis=1, kind="stable")
+        k, thr = self.config.k, self.config.diversity_threshold
+        for b in range(len(q)):
+            ranked = order[b] if thr is not None else order[b, :k]
+            pos, kept = select_diverse(scores[b, ranked], rows[ranked], vecs[ranked], k, thr)
+            out_s[b, : len(pos)], out_i[b, : len(pos)] = scores[b, ranked[pos]], kept
         return out_s, out_i

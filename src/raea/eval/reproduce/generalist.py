@@ -67,6 +67,8 @@ class GeneralistPreset:
         gen: ``raea train`` options of the generalist and of multi-task BC (which adds ``k=0``).
         gen_steps: the generalist's training steps; ft_steps, ft_lr: the brief fine-tune's.
         task_steps: per-task BC / RAEA training steps.
+        fragment_length, stride: the bank's fragments (8 steps every 4: half the retrieved tokens of the
+            default 16, which a many-task training run pays for at every step).
         anchor: the anchoring lambda of ``gen-anchor``.
         return_steps: steps of the episode return (REGENT's 100-step Meta-World episodes).
         max_steps: rollout step limit (``None`` = the suite's).
@@ -86,6 +88,8 @@ class GeneralistPreset:
     ft_steps: int = 300
     ft_lr: float = 3e-4
     task_steps: int = 1000
+    fragment_length: int = 8
+    stride: int = 4
     anchor: float = 10.0
     return_steps: int = 100
     max_steps: int | None = None
@@ -256,7 +260,15 @@ def banks(g: Generalist) -> None:
     train = g.bank()
     if not _done(g, train).exists():
         _log(f"bank build {g.work / 'demos' / 'train'} -> {train}")
-        run_build(BuildCmd(source=(g.work / "demos" / "train",), out=train, progress=False))
+        p = g.preset
+        build = BuildCmd(
+            source=(g.work / "demos" / "train",),
+            out=train,
+            fragment_length=p.fragment_length,
+            stride=p.stride,
+            progress=False,
+        )
+        run_build(build)
         _mark(g, train)
     for n in g.preset.demos:
         grown = g.bank(n)
