@@ -131,7 +131,10 @@ CASES = [
     (["train", "--demos", "{ds}", "--out", "{root}/r", "--k", "0", "--cameras", "nope"], "nope"),
     (["train", "--demos", "{ds}", "--out", "{root}/r", "--pointcloud-bounds", "1,2"], "--pointcloud-bounds"),
     (["train", "--demos", "{ds}", "--out", "{root}/r", "--retrieval-scope", "tsk"], "'tsk'"),
-    (["train", "--demos", "{ds}", "--out", "{root}/r", "--instruction-dropout", "2"], "--instruction-dropout"),
+    (
+        ["train", "--demos", "{ds}", "--out", "{root}/r", "--instruction-dropout", "2"],
+        "--instruction-dropout",
+    ),
     (["train", "--demos", "{ds}", "--out", "{root}/r", "--tokens", "flat"], "'flat'"),
     (["train", "--demos", "{ds}", "--out", "{root}/r", "--anchor", "-1"], "--anchor"),
     (["train", "--demos", "{ds}", "--out", "{root}/r", "--method", "../x"], "--method"),

@@ -130,6 +130,7 @@ class Retriever:
                 f"encoder is {mine}; rebuild the bank or load the bank's encoders"
             )
         self.bank, self.encoder, self.config = bank, encoder, config
+        self._subsets: dict[tuple, tuple[np.ndarray, np.ndarray] | None] = {}
 
     def query_vectors(
         self, *, instr_vec: np.ndarray | None = None, obs_vec: np.ndarray | None = None
@@ -204,9 +205,9 @@ class Retriever:
         k, thr = self.config.k, self.config.diversity_threshold
         out_s = np.full((len(q), k), EMPTY_SCORE, np.float32)
         out_i = np.full((len(q), k), -1, np.int64)
-        mask = self.bank.allowed(include, exclude)
-        if mask is not None and int(mask.sum()) <= SMALL_SUBSET:
-            return self._retrieve_subset(q, np.flatnonzero(mask), out_s, out_i)
+        subset = self._subset(include, exclude)
+        if subset is not None:
+            return self._retrieve_subset(q, *subset, out_s, out_i)
         todo = np.arange(len(q))
         fetch = k if thr is None else k * self.config.overfetch
         while len(todo):
@@ -223,19 +224,44 @@ class Retriever:
             todo, fetch = np.asarray(again, dtype=np.int64), fetch * 4
         return out_s, out_i
 
+    def _subset(self, include: Filter | None, exclude: Filter | None) -> tuple[np.ndarray, np.ndarray] | None:
+        """The allowed rows and their vectors when the filters leave at most :data:`SMALL_SUBSET` of them
+        (else ``None``); the last few filters' subsets are kept (a policy asks for one task every step)."""
+        if (include is None or include.is_empty()) and (exclude is None or exclude.is_empty()):
+            return None
+        key = (include, exclude, len(self.bank))
+        if key in self._subsets:
+            return self._subsets[key]
+        mask = self.bank.allowed(include, exclude)
+        found = None
+        if mask is not None and int(mask.sum()) <= SMALL_SUBSET:
+            rows = np.flatnonzero(mask)
+            found = rows, np.asarray(self.bank.vectors[rows], np.float32)
+        if len(self._subsets) >= 8:
+            self._subsets.pop(next(iter(self._subsets)))
+        self._subsets[key] = found
+        return found
+
     def _retrieve_subset(
-        self, q: np.ndarray, rows: np.ndarray, out_s: np.ndarray, out_i: np.ndarray
+        self, q: np.ndarray, rows: np.ndarray, vecs: np.ndarray, out_s: np.ndarray, out_i: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`retrieve` over a small allowed set (e.g. one task's fragments): every allowed row is
-        scored once and the diversity rule walks each query's full ranking (no re-fetching)."""
+        """:meth:`retrieve` over a small allowed set (e.g. one task's fragments) held in memory: every
+        allowed row is scored; the diversity rule walks each query's best ``k * overfetch`` candidates, and
+        its whole ranking only if fewer than ``k`` of those survive."""
         if not len(rows):
             return out_s, out_i
-        vecs = np.asarray(self.bank.vectors[rows], np.float32)  # (n, dim)
         scores = q @ vecs.T  # (B, n)
-        order = np.argsort(-scores, axis=1, kind="stable")
         k, thr = self.config.k, self.config.diversity_threshold
+        top = min(len(rows), k if thr is None else k * self.config.overfetch)
+        part = np.argpartition(-scores, top - 1, axis=1)[:, :top] if top < len(rows) else None
         for b in range(len(q)):
-            ranked = order[b] if thr is not None else order[b, :k]
+            if part is None:
+                ranked = np.argsort(-scores[b], kind="stable")
+            else:
+                ranked = part[b][np.argsort(-scores[b, part[b]], kind="stable")]
             pos, kept = select_diverse(scores[b, ranked], rows[ranked], vecs[ranked], k, thr)
+            if len(pos) < k and part is not None and thr is not None:  # too few survived: the whole ranking
+                ranked = np.argsort(-scores[b], kind="stable")
+                pos, kept = select_diverse(scores[b, ranked], rows[ranked], vecs[ranked], k, thr)
             out_s[b, : len(pos)], out_i[b, : len(pos)] = scores[b, ranked[pos]], kept
         return out_s, out_i

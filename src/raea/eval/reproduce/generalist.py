@@ -449,7 +449,7 @@ def _mark(g: Generalist, folder: Path) -> None:
 
 
 def run(g: Generalist, report: Path, threads: int | None = None) -> Path:
-    """Every stage, seed-major; the report is rewritten after each seed. Returns the report's path."""
+    """Every stage, seed-major and N by N; the report is rewritten after each (seed, N). Returns its path."""
     from raea.eval.reproduce.generalist_report import write_report
     from raea.eval.reproduce.record import record_cells
 
@@ -464,13 +464,15 @@ def run(g: Generalist, report: Path, threads: int | None = None) -> Path:
     for seed in g.preset.train_seeds:
         train_generalists(g, seed, threads)
         jobs = g.jobs(seed)
-        for job in jobs:
-            make_run(g, job, threads)
-        found = evaluate(g, jobs)
-        record_cells(report, found)
-        cells += found
-        path = write_report(g, cells, refs, report)
-        _log(f"seed {seed} done; report {path}")
+        for i, n in enumerate(g.preset.demos):  # zero-shot MT-BC (N = 0) goes with the first N
+            group = [j for j in jobs if j.demos == n or (i == 0 and j.demos == 0)]
+            for job in group:
+                make_run(g, job, threads)
+            found = evaluate(g, group)
+            record_cells(report, found)
+            cells += found
+            path = write_report(g, cells, refs, report)
+            _log(f"seed {seed}, N = {n} done; report {path}")
     return path
 
 
