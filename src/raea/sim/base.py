@@ -251,8 +251,15 @@ def _metaworld() -> SuiteSpec:
     return SUITE
 
 
+def _kitchen() -> SuiteSpec:
+    from raea.sim.kitchen import SUITE
+
+    return SUITE
+
+
 REGISTRY: dict[str, Callable[[], SuiteSpec]] = {
     "metaworld": _metaworld,
+    "kitchen": _kitchen,
 }
 """Suite name -> a function that imports the simulator and returns its :class:`SuiteSpec`."""
 
