@@ -172,6 +172,7 @@ CASES = [
     (["reproduce", "metaworld-generalist", "--preset", "quik"], "quik"),
     (["reproduce", "metaworld-generalist", "--demos", "0"], "--demos"),
     (["reproduce", "metaworld-generalist", "--methods", "gen,gne"], "gne"),
+    (["reproduce", "metaworld-generalist", "--gen-steps", "0"], "--gen-steps"),
     (["reproduce", "metawrld-generalist"], "metawrld"),
 ]
 

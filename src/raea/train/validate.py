@@ -170,7 +170,9 @@ def validation_rollouts(
     total = count = 0
     for task in tasks:
         seeds = validation_seeds(suite, task, n, base)
-        recs = rollout_from_seeds(run, task, seeds, workers=workers, progress=progress)
+        # validation, not evaluation: the memory may hold the task (a generalist's tasks left out of its
+        # training, a positive control), never an episode started where these rollouts start
+        recs = rollout_from_seeds(run, task, seeds, workers=workers, progress=progress, task_in_bank=True)
         wins = sum(r.success for r in recs)
         per_task[task] = {"successes": wins, "n": len(recs), "env_seeds": seeds}
         total, count = total + wins, count + len(recs)

@@ -382,6 +382,35 @@ def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
     (job.run / DONE).write_text(_now())
 
 
+def make_runs(g: Generalist, jobs: Sequence[Job], threads: int | None = None) -> None:
+    """:func:`make_run` for every job not done, ``g.workers`` at a time (spawned processes, one thread
+    each unless ``threads`` says otherwise: two small training runs fill two cores better than one run on
+    two threads). A failed run stops the comparison after the others end."""
+    pending = [j for j in jobs if not (j.run / DONE).exists()]
+    if g.workers <= 1 or len(pending) <= 1:
+        for job in pending:
+            make_run(g, job, threads)
+        return
+    import multiprocessing as mp
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    single = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+    saved = {k: os.environ.get(k) for k in single}
+    os.environ.update(single)  # before the spawned interpreters import numpy (see stages.train_group)
+    try:
+        with ProcessPoolExecutor(max_workers=g.workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = [pool.submit(make_run, g, job, threads or 1) for job in pending]
+            for future in futures:
+                future.result()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def _label(job: Job) -> None:
     """The evaluation cell's key in the run's config: method, demos, seed."""
     from raea.run import read_run_config, write_run_config
@@ -466,8 +495,7 @@ def run(g: Generalist, report: Path, threads: int | None = None) -> Path:
         jobs = g.jobs(seed)
         for i, n in enumerate(g.preset.demos):  # zero-shot MT-BC (N = 0) goes with the first N
             group = [j for j in jobs if j.demos == n or (i == 0 and j.demos == 0)]
-            for job in group:
-                make_run(g, job, threads)
+            make_runs(g, group, threads)
             found = evaluate(g, group)
             record_cells(report, found)
             cells += found
@@ -506,6 +534,8 @@ class GeneralistCmd:
         demos: override the N values, e.g. ``1,5``.
         rollouts: override rollouts per cell.
         methods: override the methods (comma-separated).
+        gen_steps: override the generalist's (and multi-task BC's) training steps.
+        ft_steps: override the fine-tune steps of ``gen-ft`` and ``mtbc-ft``.
         workers: processes for collection and rollouts.
         threads: torch threads of every training run (default: the trainer's).
     """
@@ -518,6 +548,8 @@ class GeneralistCmd:
     demos: str | None = None
     rollouts: int | None = None
     methods: str | None = None
+    gen_steps: int | None = None
+    ft_steps: int | None = None
     workers: int = 2
     threads: int | None = None
 
@@ -530,6 +562,9 @@ class GeneralistCmd:
             raise UserError(f"--rollouts must be in 1..1000, got {self.rollouts}")
         if self.threads is not None and not 1 <= self.threads <= 256:
             raise UserError(f"--threads must be in 1..256, got {self.threads}")
+        for flag, steps in (("--gen-steps", self.gen_steps), ("--ft-steps", self.ft_steps)):
+            if steps is not None and not 1 <= steps <= 10_000_000:
+                raise UserError(f"{flag} must be in 1..10000000, got {steps}")
         for flag, spec in (("--seeds", self.seeds), ("--demos", self.demos)):
             for v in _split(spec):
                 if not v.isdigit() or int(v) > 100_000 or (flag == "--demos" and int(v) < 1):
@@ -549,6 +584,8 @@ class GeneralistCmd:
             demos=tuple(int(n) for n in _split(self.demos)) or None,
             rollouts=self.rollouts,
             methods=tuple(_split(self.methods)) or None,
+            gen_steps=self.gen_steps,
+            ft_steps=self.ft_steps,
         )
 
     @property
