@@ -26,4 +26,12 @@ fi
 "$VENV/bin/python" -c "import torch, sys; sys.exit(0 if torch.__version__.startswith('2.13.0') else 1)" 2>/dev/null \
   || "$VENV/bin/python" -m pip install -q torch==2.13.0
 "$VENV/bin/python" -m pip install -q -e ".[$EXTRAS]"
+# openpi-client (raea client, and the server tests' real client). Installed without its dependencies on
+# purpose: 0.1.2 pins numpy<2 (raea has numpy 2) and pulls dm-tree and pillow, while the module raea uses,
+# openpi_client.websocket_client_policy, needs only websockets, msgpack and numpy (raea's own dependencies)
+# and typing_extensions, which it imports without declaring. Checked with numpy 2.4: its msgpack-numpy
+# round-trips arrays and scalars, and the server tests drive raea serve through it.
+"$VENV/bin/python" -c "import importlib.metadata as m, openpi_client.websocket_client_policy
+assert m.version('openpi-client') == '0.1.2'" 2>/dev/null \
+  || "$VENV/bin/python" -m pip install -q --no-deps openpi-client==0.1.2 typing_extensions
 echo "[install] done: $("$VENV/bin/python" -c 'import raea; print("raea", raea.__version__)')"

@@ -100,6 +100,18 @@ def _eval(argv: list[str], prog: str) -> int:
     return run_eval(_parse(EvalCmd, argv, prog))
 
 
+def _serve(argv: list[str], prog: str) -> int:
+    from raea.serve.commands import ServeCmd, run_serve
+
+    return run_serve(_parse(ServeCmd, argv, prog))
+
+
+def _client(argv: list[str], prog: str) -> int:
+    from raea.serve.commands import ClientCmd, run_client
+
+    return run_client(_parse(ClientCmd, argv, prog))
+
+
 def _reproduce(argv: list[str], prog: str) -> int:
     if argv and argv[0].endswith(GENERALIST_SUFFIX):  # raea reproduce metaworld-generalist ...
         from raea.eval.reproduce.generalist import GeneralistCmd, reproduce_generalist
@@ -127,6 +139,8 @@ COMMANDS: dict[str, tuple[Callable[[list[str], str], int], str]] = {
     ),
     "eval": (_eval, "Roll trained policies out in a suite's simulator and report success rates."),
     "reproduce": (_reproduce, "Run the paper's experiment on a suite end to end and write a report."),
+    "serve": (_serve, "Serve a trained policy to a robot over openpi's websocket protocol."),
+    "client": (_client, "Drive simulator episodes through a running policy server (openpi-client)."),
 }
 """Command name -> (handler, one-line help)."""
 
