@@ -138,3 +138,12 @@ def test_raea_client_drives_a_toy_episode_through_the_server(server, tmp_path, c
     assert outcome == "success" or int(steps) == 9
     frames = read_mp4_frames(video)
     assert frames.shape == (int(steps) + 1, 32, 64, 3)  # reset + each step, two cameras side by side
+
+
+def test_serve_pins_the_encoders_threads_before_their_first_use() -> None:
+    from raea.encoders import load_encoders
+    from raea.serve.commands import _pin_threads
+
+    enc = load_encoders(("text", "image"))  # lazy: no model is loaded here
+    _pin_threads(enc, 1)
+    assert {name: e.config.threads for name, e in enc.encoders.items()} == {"text": 1, "image": 1}

@@ -40,7 +40,8 @@ class ServeCmd:
         scope: retrieval scope override: "all", "task" (needs a task key) or "instruction" (the task
             inferred from the instruction); default: the run's.
         max_message_mb: request size limit in MiB (larger messages close their connection).
-        threads: torch intra-op threads of the inference worker.
+        threads: intra-op threads of the inference worker (torch and the ONNX encoders); 1 is fastest on
+            cores shared with other work.
         device: where the policy runs: cpu (default), cuda, cuda:N or auto.
         bank: memory bank to retrieve from instead of the run's bank_path.
     """
@@ -64,8 +65,13 @@ def load_served(
     device: str = "cpu",
     bank: str | Path | None = None,
     encoder: Any | None = None,
+    encoder_threads: int | None = None,
 ) -> ServedPolicy:
     """The :class:`~raea.serve.session.ServedPolicy` of a run folder (loaded with the run's own loader).
+
+    ``encoder`` defaults to the run's frozen encoders; ``encoder_threads`` sets their onnxruntime threads
+    (default: theirs, two). One thread is faster on cores shared with other work (27 against 45 ms a
+    request measured on 2 busy cores).
 
     Raises:
         RunError: the run is missing, corrupt or not a RAEA run; UserError: a bad key map.
@@ -88,10 +94,26 @@ def load_served(
         kwargs["scope"] = scope
     if bank is not None:
         kwargs["bank"] = bank
-    if encoder is not None:
-        kwargs["encoder"] = encoder
+    if encoder is None:
+        from raea.encoders import encoders_for
+
+        encoder = encoders_for(cfg.get("encoder_identity") or None)
+        if encoder_threads is not None:
+            _pin_threads(encoder, encoder_threads)
+    kwargs["encoder"] = encoder
     policy = RAEAPolicy.from_run(cfg, **kwargs)
     return ServedPolicy(policy, keymap, run_dir)
+
+
+def _pin_threads(encoder: Any, threads: int) -> None:
+    """Sets the intra-op threads of a ``MultiModalEncoder``'s encoders before their first use (they open
+    their onnxruntime sessions lazily, with their config's ``threads``)."""
+    import dataclasses
+
+    for enc in encoder.encoders.values():
+        config = getattr(enc, "config", None)
+        if dataclasses.is_dataclass(config) and not isinstance(config, type) and hasattr(config, "threads"):
+            enc.config = dataclasses.replace(config, threads=threads)
 
 
 def run_serve(cmd: ServeCmd) -> int:
@@ -113,8 +135,11 @@ def run_serve(cmd: ServeCmd) -> int:
     import torch
 
     torch.set_num_threads(cmd.threads)
-    served = load_served(cmd.policy, cmd.keys, cmd.scope, resolve_device(cmd.device), cmd.bank)
+    served = load_served(
+        cmd.policy, cmd.keys, cmd.scope, resolve_device(cmd.device), cmd.bank, encoder_threads=cmd.threads
+    )
     print(f"raea serve: loaded {cmd.policy}; warm-up request {served.warm_up():.0f} ms", file=sys.stderr)
+    torch.set_num_threads(cmd.threads)  # loading an encoder may have set its own thread count
     server = PolicyServer(served, cmd.api_key, int(cmd.max_message_mb * (1 << 20)))
     print(
         f"raea serve: {cmd.policy} on ws://{cmd.host}:{cmd.port} (health: http://{cmd.host}:{cmd.port}/healthz"
