@@ -115,12 +115,15 @@ def test_client_refuses_bad_options_in_one_line(capsys) -> None:
         assert err.startswith("raea client: error:") and message in err, err
 
 
-def test_raea_client_drives_a_toy_episode_through_the_server(server, tmp_path, capsys) -> None:
+def test_raea_client_drives_a_toy_episode_through_the_server(server, tmp_path, capsys, caplog) -> None:
+    import logging
+
     import toy_suite
 
     from raea.eval.video import read_mp4_frames
     from raea.sim.base import register_suite, unregister_suite
 
+    caplog.set_level(logging.INFO, logger="raea.serve")
     register_suite(toy_suite.SUITE)
     try:
         video = tmp_path / "ep.mp4"
@@ -133,6 +136,8 @@ def test_raea_client_drives_a_toy_episode_through_the_server(server, tmp_path, c
         r"^episode \d \(env seed \d+\): (success|failure) after (\d+) steps, (\d+) requests", out, re.M
     )
     assert len(lines) == 2 and re.search(r"toy/reach-left: \d/2 successes through ws://", out), out
+    # one session (a new episode on the server) per episode
+    assert sum("session opened" in r.getMessage() for r in caplog.records) == 2
     outcome, steps, requests = lines[0]
     assert int(requests) == (int(steps) + 1) // 2  # 2 actions a reply, all executed
     assert outcome == "success" or int(steps) == 9

@@ -206,6 +206,9 @@ def run_client(cmd: ClientCmd) -> int:
     wins = 0
     try:
         for i in range(cmd.episodes):
+            if i:  # one connection per episode: the server starts a session (an episode) per connection,
+                _close(client)  # and openpi-client's reset() sends nothing
+                client = _connect(cmd.server, cmd.api_key)
             record = cmd.video is not None and i == 0
             seed = spec.eval_env_seed(cmd.seed, i)
             ep = drive_episode(client, env, cmd.task, instruction, seed, max_steps, video=record)
@@ -220,8 +223,16 @@ def run_client(cmd: ClientCmd) -> int:
                 print(f"video: {cmd.video}")
     finally:
         env.close()
+        _close(client)
     print(f"{cmd.suite}/{cmd.task}: {wins}/{cmd.episodes} successes through {cmd.server}")
     return 0
+
+
+def _close(client: Any) -> None:
+    """Closes an openpi client's connection (it has no public close; its socket is ``_ws``)."""
+    ws = getattr(client, "_ws", None)
+    if ws is not None:
+        ws.close()
 
 
 def _connect(url: str, api_key: str | None) -> Any:
