@@ -128,3 +128,28 @@ def test_api_key(served) -> None:
 def test_healthz(server) -> None:
     with urllib.request.urlopen(f"http://127.0.0.1:{server.port}/healthz", timeout=10) as r:
         assert r.status == 200 and r.read() == b"ok\n"
+
+
+def test_a_retrieval_off_run_is_served_too(tmp_path) -> None:
+    from serve_synth import make_run
+
+    from raea.serve.commands import load_served
+
+    run, enc = make_run(tmp_path, k=0)  # plain BC: the same network without retrieval
+    with ServerThread(PolicyServer(load_served(run, encoder=enc))) as srv:
+        c = WebsocketClientPolicy(srv.url)
+        meta = c.get_server_metadata()
+        assert meta["policy"]["retrieval"] is False and meta["policy"]["k"] == 0
+        assert c.infer(observation(0))["actions"].shape == (2, 2)
+        c._ws.close()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [({"max_message_bytes": 0}, "size limit must be in"), ({"api_key": " "}, "must not be empty")],
+)
+def test_server_options_are_checked(served, kwargs, message) -> None:
+    from raea.errors import UserError
+
+    with pytest.raises(UserError, match=message):
+        PolicyServer(served, **kwargs)
