@@ -3,7 +3,7 @@
 Examples::
 
     raea serve --policy runs/raea --port 8000 --api-key "$KEY" --keys droid-keys.json
-    raea client --suite metaworld --task bin-picking-v3 --server ws://localhost:8000 --video ep.mp4
+    raea client --suite SUITE --task TASK --server ws://localhost:8000 --video ep.mp4
 
 ``raea serve`` loads the run once and serves it over openpi's websocket protocol (:mod:`raea.serve.server`)
 until interrupted; ``raea client`` drives simulator episodes through a running server with openpi-client

@@ -5,7 +5,7 @@ A robot names its observation keys its own way (openpi's DROID client sends
 ``prompt``). A :class:`KeyMap` says which request key feeds which input of the run; it is read from a JSON
 file (:func:`load_keymap`) and checked against the run at start-up::
 
-    {"cameras": {"observation/exterior_image_1_left": "corner", "observation/wrist_image_left": "topview"},
+    {"cameras": {"observation/exterior_image_1_left": "cam_a", "observation/wrist_image_left": "cam_b"},
      "proprio": "observation/joint_position",
      "instruction": "prompt",
      "task": "task"}
