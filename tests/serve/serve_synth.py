@@ -21,43 +21,47 @@ CAMS = {"above": (32, 32), "tilted": (32, 32)}
 TASK = "reach-left"
 
 
-def episode(task: str, k: int, T: int = 10) -> Episode:
+def episode(task: str, k: int, T: int = 10, emb: EmbodimentSpec = EMB, cams: dict = CAMS) -> Episode:
     rng = np.random.default_rng(zlib.crc32(f"{task}/{k}".encode()))
     return Episode(
         source="toy",
-        embodiment=EMB,
+        embodiment=emb,
         episode_id=f"{task}/{k:06d}",
         task=task,
         instructions=[f"move the point {task.split('-')[1]}"],
-        images={c: rng.integers(0, 256, (T, h, w, 3), dtype=np.uint8) for c, (h, w) in CAMS.items()},
-        proprio=rng.uniform(-0.5, 0.5, (T, 2)).astype(np.float32),
-        actions=rng.uniform(-1, 1, (T, 2)).astype(np.float32),
+        images={c: rng.integers(0, 256, (T, h, w, 3), dtype=np.uint8) for c, (h, w) in cams.items()},
+        proprio=rng.uniform(-0.5, 0.5, (T, emb.proprio_dim)).astype(np.float32),
+        actions=rng.uniform(-1, 1, (T, emb.action_dim)).astype(np.float32),
         seed=k,
         fps=10.0,
     )
 
 
-def write(root: Path, tasks: tuple[str, ...], n: int) -> Path:
+def write(root: Path, tasks: tuple[str, ...], n: int, emb: EmbodimentSpec = EMB, cams: dict = CAMS) -> Path:
     from raea.datasets import LeRobotWriter
 
-    with LeRobotWriter(root, embodiment=EMB, fps=10.0, robot_type="point", source="toy", cameras=CAMS) as w:
+    with LeRobotWriter(root, embodiment=emb, fps=10.0, robot_type="point", source="toy", cameras=cams) as w:
         for task in tasks:
             for k in range(n):
-                w.add_episode(episode(task, k))
+                w.add_episode(episode(task, k, emb=emb, cams=cams))
     return root
 
 
-def make_run(root: Path, k: int = 2) -> tuple[Path, object]:
-    """Trains the tiny run (1 step; retrieval k from a bank of two other tasks); returns (RUN, encoder)."""
+def make_run(
+    root: Path, k: int = 2, emb: EmbodimentSpec = EMB, cams: dict = CAMS, task: str = TASK
+) -> tuple[Path, object]:
+    """Trains the tiny run (1 step; retrieval k from a bank of two other tasks); returns (RUN, encoder).
+
+    The default robot is the toy suite's; ``emb`` and ``cams`` give another (e.g. Meta-World's)."""
     from raea.bank import BuildConfig, build_bank
     from raea.datasets import open_dataset
     from raea.train.commands import run_training
 
     enc = fake_encoder()
-    demos = write(root / "demos", (TASK,), 3)
+    demos = write(root / "demos", (task,), 3, emb, cams)
     bank = None
     if k:
-        other = write(root / "bank-demos", ("reach-right", "reach-up"), 2)
+        other = write(root / "bank-demos", ("reach-right", "reach-up"), 2, emb, cams)
         bank = root / "bank"
         build_bank(
             bank,

@@ -49,7 +49,7 @@ def test_a_droid_style_key_map_feeds_the_runs_inputs(world, served, tmp_path) ->
         c._ws.close()
     session = served.new_session()
     for t, a in enumerate(got):
-        np.testing.assert_array_equal(a, session.infer(observation(t)).actions)
+        np.testing.assert_allclose(a, session.infer(observation(t)).actions, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize(
@@ -152,3 +152,23 @@ def test_serve_pins_the_encoders_threads_before_their_first_use() -> None:
     enc = load_encoders(("text", "image"))  # lazy: no model is loaded here
     _pin_threads(enc, 1)
     assert {name: e.config.threads for name, e in enc.encoders.items()} == {"text": 1, "image": 1}
+
+
+@pytest.mark.slow
+def test_raea_client_drives_a_metaworld_episode(tmp_path, capsys) -> None:
+    """The real simulator through the server: a tiny run with Meta-World's robot and camera names."""
+    from serve_synth import make_run
+
+    from raea.eval.video import read_mp4_frames
+    from raea.sim.base import get_suite
+
+    spec = get_suite("metaworld")
+    task, cams = spec.tasks[0], spec.default_cameras[:2]
+    run, enc = make_run(tmp_path, k=2, emb=spec.embodiment, cams={c: (32, 32) for c in cams}, task=task)
+    with ServerThread(PolicyServer(load_served(run, encoder=enc))) as srv:
+        video = tmp_path / "mw.mp4"
+        args = ["client", "--suite", "metaworld", "--task", task, "--server", srv.url, "--max-steps", "8"]
+        assert main([*args, "--video", str(video)]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"after (\d+) steps, (\d+) requests", out) and f"metaworld/{task}: " in out
+    assert read_mp4_frames(video).shape[1:] == (32, 64, 3)

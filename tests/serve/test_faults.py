@@ -91,7 +91,8 @@ def test_another_image_size_is_resized_as_in_training(client, served) -> None:
     big = observation(0, size=(48, 40))
     reply = client.infer(big)
     small = {**big, **{c: resize_image(big[c], (32, 32)) for c in ("above", "tilted")}}
-    np.testing.assert_array_equal(reply["actions"], served.new_session().infer(small).actions)
+    expect = served.new_session().infer(small).actions
+    np.testing.assert_allclose(reply["actions"], expect, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize(

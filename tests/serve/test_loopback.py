@@ -96,7 +96,8 @@ def test_two_concurrent_sessions_never_mix(server, served) -> None:
         assert [r["request_id"] for r in got[name]] == [f"{name}-{i}" for i in range(8)]
         assert [r["episode"]["index"] for r in got[name]] == [1] * 8
         for a, b in zip(got[name], alone[name], strict=True):
-            np.testing.assert_array_equal(a["actions"], b)
+            # (to float rounding: the server thread and this one may reduce with other thread counts)
+            np.testing.assert_allclose(a["actions"], b, rtol=1e-5, atol=1e-6)
 
 
 def test_an_error_is_a_text_frame_and_the_session_goes_on(client) -> None:
