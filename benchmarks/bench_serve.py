@@ -229,6 +229,66 @@ def summary(clients: list[Client], wall: float) -> dict[str, Any]:
     }
 
 
+def phase_single(args: argparse.Namespace, port: int, result: dict[str, Any]) -> dict[str, Any]:
+    server = Server(args.run, port, args.threads)
+    url = f"ws://127.0.0.1:{port}"
+    meta = WebsocketClientPolicy(url).get_server_metadata()
+    result["policy"] = {k: meta[k] for k in ("policy", "action_horizon", "chunk_length", "image_size")}
+    result["server_ready_s"] = round(server.ready_s, 1)
+    cpu0 = server.cpu_s()
+    clients, wall = run_clients(url, 1, args.rate, args.single_requests / args.rate)
+    out = {**summary(clients, wall), "server_cpu_pct": 100 * (server.cpu_s() - cpu0) / wall}
+    server.stop()
+    return out
+
+
+def phase_concurrent(args: argparse.Namespace, port: int) -> dict[str, Any]:
+    server = Server(args.run, port, args.threads)
+    cpu0, load0 = server.cpu_s(), os.getloadavg()
+    clients, wall = run_clients(f"ws://127.0.0.1:{port}", args.clients, args.rate, args.seconds)
+    out = {
+        **summary(clients, wall),
+        "target_rate_hz": args.rate,
+        "server_cpu_pct": 100 * (server.cpu_s() - cpu0) / wall,
+        "load_average_before": load0,
+        "load_average_after": os.getloadavg(),
+        "errors": sorted({e for c in clients for e in c.errors})[:5],
+    }
+    server.stop()
+    return out
+
+
+def phase_restart(args: argparse.Namespace, port: int) -> dict[str, Any]:
+    box: dict[str, Any] = {"server": Server(args.run, port, args.threads)}
+
+    def restart() -> None:
+        time.sleep(args.restart_after)
+        box["killed_at"] = time.perf_counter()
+        box["server"].kill()
+        box["server"] = Server(args.run, port, args.threads)
+        box["back_at"] = time.perf_counter()
+
+    url = f"ws://127.0.0.1:{port}"
+    clients, wall = run_clients(
+        url, args.restart_clients, args.rate, 2 * args.restart_after + 30, True, restart
+    )
+    killed = box["killed_at"]
+    outages = []
+    for c in clients:
+        before = [t for t in c.reply_times if t <= killed]
+        after = [t for t in c.reply_times if t > killed]
+        outages.append(round(after[0] - before[-1], 2) if before and after else None)
+    box["server"].stop()
+    return {
+        **summary(clients, wall),
+        "server_restart_s": round(box["back_at"] - killed, 1),
+        "outage_s_per_client": outages,
+        "failed_requests": sum(c.failed for c in clients),
+        "reconnects": sum(c.reconnects for c in clients),
+        "replies_after_restart": [sum(t > killed for t in c.reply_times) for c in clients],
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--run", required=True)
@@ -250,65 +310,15 @@ def main() -> None:
         "args": {k: str(v) for k, v in vars(args).items()},
     }
     port = free_port()
-    url = f"ws://127.0.0.1:{port}"
-
-    if "single" in phases:
-        server = Server(args.run, port, args.threads)
-        meta = WebsocketClientPolicy(url).get_server_metadata()
-        result["policy"] = {k: meta[k] for k in ("policy", "action_horizon", "chunk_length", "image_size")}
-        result["server_ready_s"] = round(server.ready_s, 1)
-        seconds = args.single_requests / args.rate
-        cpu0 = server.cpu_s()
-        clients, wall = run_clients(url, 1, args.rate, seconds)
-        result["single"] = {**summary(clients, wall), "server_cpu_pct": 100 * (server.cpu_s() - cpu0) / wall}
-        server.stop()
-        print("single", json.dumps(result["single"]), flush=True)
-
-    if "concurrent" in phases:
-        server = Server(args.run, port, args.threads)
-        cpu0, load0 = server.cpu_s(), os.getloadavg()
-        clients, wall = run_clients(url, args.clients, args.rate, args.seconds)
-        result["concurrent"] = {
-            **summary(clients, wall),
-            "target_rate_hz": args.rate,
-            "server_cpu_pct": 100 * (server.cpu_s() - cpu0) / wall,
-            "load_average_before": load0,
-            "load_average_after": os.getloadavg(),
-            "errors": sorted({e for c in clients for e in c.errors})[:5],
-        }
-        server.stop()
-        print("concurrent", json.dumps(result["concurrent"]), flush=True)
-
-    if "restart" in phases:
-        box: dict[str, Any] = {"server": Server(args.run, port, args.threads)}
-
-        def restart() -> None:
-            time.sleep(args.restart_after)
-            box["killed_at"] = time.perf_counter()
-            box["server"].kill()
-            box["server"] = Server(args.run, port, args.threads)
-            box["back_at"] = time.perf_counter()
-
-        clients, wall = run_clients(
-            url, args.restart_clients, args.rate, 2 * args.restart_after + 30, True, restart
-        )
-        killed = box["killed_at"]
-        outages = []
-        for c in clients:
-            before = [t for t in c.reply_times if t <= killed]
-            after = [t for t in c.reply_times if t > killed]
-            outages.append(round(after[0] - before[-1], 2) if before and after else None)
-        result["restart"] = {
-            **summary(clients, wall),
-            "server_restart_s": round(box["back_at"] - killed, 1),
-            "outage_s_per_client": outages,
-            "failed_requests": sum(c.failed for c in clients),
-            "reconnects": sum(c.reconnects for c in clients),
-            "replies_after_restart": [sum(t > killed for t in c.reply_times) for c in clients],
-        }
-        box["server"].stop()
-        print("restart", json.dumps(result["restart"]), flush=True)
-
+    for name in ("single", "concurrent", "restart"):
+        if name in phases:
+            if name == "single":
+                result[name] = phase_single(args, port, result)
+            else:
+                result[name] = (
+                    phase_concurrent(args, port) if name == "concurrent" else phase_restart(args, port)
+                )
+            print(name, json.dumps(result[name]), flush=True)
     result["load_average_end"] = os.getloadavg()
     text = json.dumps(result, indent=2)
     print(text)

@@ -148,6 +148,8 @@ def run_serve(cmd: ServeCmd) -> int:
     )
     try:
         asyncio.run(server.run(cmd.host, cmd.port))
+    except KeyboardInterrupt:
+        print("raea serve: stopped", file=sys.stderr)
     except OSError as e:  # the port is taken, or the host is not an interface of this machine
         raise UserError(f"cannot listen on {cmd.host}:{cmd.port}: {e.strerror or e}") from None
     finally:

@@ -73,6 +73,7 @@ class Session:
             self.instruction = None  # a failed step leaves no half-played chunk: the next request starts anew
             raise
         out = np.stack(actions).astype(np.float32)
+        self.policy.retrieved_tasks.clear()  # kept for evaluation's retrieval precision; unbounded here
         self.step += len(out)
         return Reply(out, new, self.episode, self.step, (time.perf_counter() - start) * 1e3)
 
