@@ -391,24 +391,9 @@ def make_runs(g: Generalist, jobs: Sequence[Job], threads: int | None = None) ->
         for job in pending:
             make_run(g, job, threads)
         return
-    import multiprocessing as mp
-    import os
-    from concurrent.futures import ProcessPoolExecutor
+    from raea.eval.reproduce.stages import in_pool
 
-    single = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
-    saved = {k: os.environ.get(k) for k in single}
-    os.environ.update(single)  # before the spawned interpreters import numpy (see stages.train_group)
-    try:
-        with ProcessPoolExecutor(max_workers=g.workers, mp_context=mp.get_context("spawn")) as pool:
-            futures = [pool.submit(make_run, g, job, threads or 1) for job in pending]
-            for future in futures:
-                future.result()
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    in_pool(make_run, [(g, job, threads or 1) for job in pending], g.workers)
 
 
 def _label(job: Job) -> None:

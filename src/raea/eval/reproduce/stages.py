@@ -12,7 +12,7 @@ import multiprocessing as mp
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -226,17 +226,22 @@ def train_group(
         for job in pending:
             train_job(r, work, job, threads)
         return
-    # One BLAS / OpenMP thread per worker, set before the spawned interpreters import numpy: threaded
-    # OpenBLAS busy-waits for its helper threads, and with more runnable threads than cores (worse under a
-    # real-time scheduling policy) the first matrix product of a worker was seen spinning for 12 minutes.
+    in_pool(train_job, [(r, work, job, 1 if threads is None else threads) for job in pending], workers)
+
+
+def in_pool(fn: Callable[..., Any], calls: Sequence[tuple], workers: int) -> None:
+    """``fn(*args)`` for every ``args`` of ``calls``, ``workers`` spawned processes at a time; the first
+    failure is raised after the other calls end.
+
+    One BLAS / OpenMP thread per worker, set before the spawned interpreters import numpy: threaded
+    OpenBLAS busy-waits for its helper threads, and with more runnable threads than cores (worse under a
+    real-time scheduling policy) the first matrix product of a worker was seen spinning for 12 minutes."""
     single = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
     saved = {k: os.environ.get(k) for k in single}
     os.environ.update(single)
     try:
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-            futures = [
-                pool.submit(train_job, r, work, job, 1 if threads is None else threads) for job in pending
-            ]
+            futures = [pool.submit(fn, *args) for args in calls]
             for future in futures:
                 future.result()
     finally:
