@@ -9,6 +9,12 @@ Three phases, each against a fresh ``raea serve --policy RUN`` process (its CPU 
   slow server lowers the rate rather than queueing without bound) for ``--seconds``. Every request
   carries a request id; a reply with another id, another session's episode, or none at all is counted
   as mixed up or dropped. Reported: achieved rate, latency p50/p99, the server process's CPU use.
+- ``--chunked``: clients behave like a robot running openpi's action-chunk loop at ``--rate`` Hz
+  control: each reply's ``action_horizon`` actions are played one per control period, and the next
+  request is sent when they are done (a request every ``action_horizon / rate`` seconds). A reply that
+  comes more than one control period after its slot is *late* (the robot would have held an action
+  for a step); reported as ``late_replies`` with the control rate achieved.
+- ``--workers``: the server's inference threads (``raea serve --workers``).
 - ``restart``: ``--restart-clients`` clients at ``--rate`` Hz; the server is killed (SIGKILL) after
   ``--restart-after`` seconds and started again on the same port; each client reconnects (a new
   ``WebsocketClientPolicy``, retried every 0.2 s). Reported: the outage each client saw (last reply before
@@ -68,9 +74,10 @@ def free_port() -> int:
 class Server:
     """``raea serve`` as a subprocess; ``cpu_s()`` is its user + system CPU seconds so far."""
 
-    def __init__(self, run: str, port: int, threads: int) -> None:
+    def __init__(self, run: str, port: int, threads: int, workers: int = 1) -> None:
         self.port = port
         cmd = [sys.executable, "-m", "raea.cli", "serve", "--policy", run, "--port", str(port)]
+        cmd += ["--workers", str(workers)]
         self.started = time.perf_counter()
         with open(f"/tmp/bench-serve-{port}.log", "a") as log:
             self.proc = subprocess.Popen(
@@ -127,11 +134,20 @@ class Client(threading.Thread):
     """One paced client: sends at ``rate`` Hz until ``stop`` is set, checks every reply's id and episode."""
 
     def __init__(
-        self, name: str, url: str, rate: float, instruction: str, stop: threading.Event, reconnect: bool
+        self,
+        name: str,
+        url: str,
+        rate: float,
+        instruction: str,
+        stop: threading.Event,
+        reconnect: bool,
+        chunked: bool = False,
     ) -> None:
         super().__init__(daemon=True)
         self.name_, self.url, self.period, self.instruction = name, url, 1.0 / rate, instruction
-        self.stop, self.reconnect = stop, reconnect
+        self.stop, self.reconnect, self.chunked = stop, reconnect, chunked
+        self.horizon = 1  # actions a reply carries (set from the metadata)
+        self.late = 0  # replies later than one control period after their slot (chunked)
         self.latencies: list[float] = []
         self.reply_times: list[float] = []
         self.server_ms: list[float] = []  # the server's own time (decode to reply), per reply
@@ -152,10 +168,12 @@ class Client(threading.Thread):
         rng = np.random.default_rng(abs(hash(self.name_)) % 2**32)
         client = self._connect()
         meta = client.get_server_metadata()
+        self.horizon = int(meta["action_horizon"])
+        period = self.period * self.horizon if self.chunked else self.period
         episode: int | None = None
         start, i = time.perf_counter(), 0
         while not self.stop.is_set():
-            slot = start + i * self.period
+            slot = start + i * period
             time.sleep(max(0.0, slot - time.perf_counter()))
             rid = f"{self.name_}-{i}"
             i += 1
@@ -172,6 +190,7 @@ class Client(threading.Thread):
                 self.reconnects += 1
                 continue
             now = time.perf_counter()
+            self.late += now - max(slot, t) > self.period
             self.replied += 1
             self.latencies.append((now - t) * 1e3)
             self.reply_times.append(now)
@@ -191,11 +210,18 @@ class Client(threading.Thread):
 
 
 def run_clients(
-    url: str, n: int, rate: float, seconds: float, reconnect: bool = False, during: Any = None
+    url: str,
+    n: int,
+    rate: float,
+    seconds: float,
+    reconnect: bool = False,
+    during: Any = None,
+    chunked: bool = False,
 ) -> tuple[list[Client], float]:
     stop = threading.Event()
     clients = [
-        Client(f"c{j}", url, rate, INSTRUCTIONS[j % len(INSTRUCTIONS)], stop, reconnect) for j in range(n)
+        Client(f"c{j}", url, rate, INSTRUCTIONS[j % len(INSTRUCTIONS)], stop, reconnect, chunked)
+        for j in range(n)
     ]
     t0 = time.perf_counter()
     for c in clients:
@@ -220,6 +246,11 @@ def summary(clients: list[Client], wall: float) -> dict[str, Any]:
         "dropped": sent - replied,
         "mixed_up": sum(c.mixed for c in clients),
         "rate_per_client_hz": round(replied / wall / len(clients), 2),
+        "chunked": clients[0].chunked,
+        "control_steps_per_client_hz": round(
+            sum(c.replied * c.horizon for c in clients) / wall / len(clients), 2
+        ),
+        "late_replies": sum(c.late for c in clients),
         "latency_ms_p50": pct(lat, 50),
         "latency_ms_p99": pct(lat, 99),
         "latency_ms_max": max(lat) if lat else None,
@@ -230,22 +261,23 @@ def summary(clients: list[Client], wall: float) -> dict[str, Any]:
 
 
 def phase_single(args: argparse.Namespace, port: int, result: dict[str, Any]) -> dict[str, Any]:
-    server = Server(args.run, port, args.threads)
+    server = Server(args.run, port, args.threads, args.workers)
     url = f"ws://127.0.0.1:{port}"
     meta = WebsocketClientPolicy(url).get_server_metadata()
     result["policy"] = {k: meta[k] for k in ("policy", "action_horizon", "chunk_length", "image_size")}
     result["server_ready_s"] = round(server.ready_s, 1)
     cpu0 = server.cpu_s()
-    clients, wall = run_clients(url, 1, args.rate, args.single_requests / args.rate)
+    clients, wall = run_clients(url, 1, args.rate, args.single_requests / args.rate, chunked=args.chunked)
     out = {**summary(clients, wall), "server_cpu_pct": 100 * (server.cpu_s() - cpu0) / wall}
     server.stop()
     return out
 
 
 def phase_concurrent(args: argparse.Namespace, port: int) -> dict[str, Any]:
-    server = Server(args.run, port, args.threads)
+    server = Server(args.run, port, args.threads, args.workers)
     cpu0, load0 = server.cpu_s(), os.getloadavg()
-    clients, wall = run_clients(f"ws://127.0.0.1:{port}", args.clients, args.rate, args.seconds)
+    url = f"ws://127.0.0.1:{port}"
+    clients, wall = run_clients(url, args.clients, args.rate, args.seconds, chunked=args.chunked)
     out = {
         **summary(clients, wall),
         "target_rate_hz": args.rate,
@@ -259,18 +291,18 @@ def phase_concurrent(args: argparse.Namespace, port: int) -> dict[str, Any]:
 
 
 def phase_restart(args: argparse.Namespace, port: int) -> dict[str, Any]:
-    box: dict[str, Any] = {"server": Server(args.run, port, args.threads)}
+    box: dict[str, Any] = {"server": Server(args.run, port, args.threads, args.workers)}
 
     def restart() -> None:
         time.sleep(args.restart_after)
         box["killed_at"] = time.perf_counter()
         box["server"].kill()
-        box["server"] = Server(args.run, port, args.threads)
+        box["server"] = Server(args.run, port, args.threads, args.workers)
         box["back_at"] = time.perf_counter()
 
     url = f"ws://127.0.0.1:{port}"
     clients, wall = run_clients(
-        url, args.restart_clients, args.rate, 2 * args.restart_after + 30, True, restart
+        url, args.restart_clients, args.rate, 2 * args.restart_after + 30, True, restart, args.chunked
     )
     killed = box["killed_at"]
     outages = []
@@ -299,6 +331,8 @@ def main() -> None:
     ap.add_argument("--restart-clients", type=int, default=2)
     ap.add_argument("--restart-after", type=float, default=10.0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--chunked", action="store_true")
     ap.add_argument("--phases", default="single,concurrent,restart")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()

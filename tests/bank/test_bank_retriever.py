@@ -173,3 +173,17 @@ def test_a_small_filtered_set_gives_the_general_paths_results(bank, monkeypatch,
         np.sum(mb.vectors_of(fast[1]) * q[:, None], axis=2)[got], fast[0][got], rtol=1e-5
     )
     assert (fast[1] >= 0).any() and set(mb.payload(fast[1][fast[1] >= 0])["task"]) == {task}
+
+
+@pytest.mark.parametrize("overfetch", [1, 8])
+def test_a_single_query_gets_what_it_gets_in_a_batch(bank, overfetch):
+    """A few queries start with a longer candidate list than a batch does (one scan, not two): the
+    diversity rule keeps the same fragments either way."""
+    r = Retriever(bank, fake_encoder(), RetrieverConfig(k=6, diversity_threshold=0.9, overfetch=overfetch))
+    q = np.random.default_rng(2).standard_normal((12, bank.dim)).astype(np.float32)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    batch_s, batch_i = r.retrieve(q)
+    for b in range(len(q)):
+        one_s, one_i = r.retrieve(q[b : b + 1])
+        np.testing.assert_array_equal(one_i[0], batch_i[b])
+        np.testing.assert_allclose(one_s[0], batch_s[b], rtol=1e-6)

@@ -104,10 +104,17 @@ def test_an_image_size_resize_cannot_handle(server, client, size, message) -> No
     _still_serving(server, client)
 
 
-def test_oversized_message_closes_only_its_connection(server, client) -> None:
-    """The server's limit here is 64 KiB: a bigger message closes the connection with code 1009."""
-    with pytest.raises(ConnectionClosedError) as info:
+def test_an_oversized_message_is_refused_and_the_session_goes_on(server, client) -> None:
+    """The server's limit here is 64 KiB: a 100 kB message gets a text frame naming both sizes."""
+    with pytest.raises(RuntimeError, match=r"request of \d+ bytes is over the limit of 65536 bytes"):
         client.infer({**observation(0), "extra": np.zeros(100_000, np.uint8)})
+    _still_serving(server, client)
+
+
+def test_a_far_oversized_message_closes_only_its_connection(server, client) -> None:
+    """Over 4 times the limit (here 256 KiB) the message is not read: its connection closes with 1009."""
+    with pytest.raises(ConnectionClosedError) as info:
+        client.infer({**observation(0), "extra": np.zeros(300_000, np.uint8)})
     assert info.value.rcvd is not None and info.value.rcvd.code == 1009
     _still_serving(server)
 

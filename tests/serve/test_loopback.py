@@ -68,18 +68,22 @@ def test_first_query_has_the_instruction_later_ones_the_observation_only(client,
     ]
 
 
-def test_two_concurrent_sessions_never_mix(server, served) -> None:
-    """Two clients at once with different instructions get exactly what each would get alone."""
+@pytest.mark.parametrize("workers", [1, 3])
+def test_concurrent_sessions_never_mix(served, workers) -> None:
+    """Clients at once with different instructions get exactly what each would get alone, whether the
+    server answers them one at a time or on several inference threads at once."""
     plans = {
         "left": [observation(t, instruction="move the point left") for t in range(8)],
         "right": [observation(100 + t, instruction="move the point right") for t in range(8)],
+        "up": [observation(200 + t, instruction="move the point up") for t in range(8)],
     }
     alone = {}
     for name, requests in plans.items():
         session = served.new_session()
         alone[name] = [session.infer(r).actions for r in requests]
     got: dict[str, list] = {}
-    barrier = threading.Barrier(2)
+    barrier = threading.Barrier(len(plans))
+    server = ServerThread(PolicyServer(served, workers=workers)).start()
 
     def drive(name: str) -> None:
         c = WebsocketClientPolicy(server.url)
@@ -92,6 +96,7 @@ def test_two_concurrent_sessions_never_mix(server, served) -> None:
         t.start()
     for t in threads:
         t.join(timeout=60)
+    server.stop()
     for name in plans:
         assert [r["request_id"] for r in got[name]] == [f"{name}-{i}" for i in range(8)]
         assert [r["episode"]["index"] for r in got[name]] == [1] * 8
@@ -147,7 +152,11 @@ def test_a_retrieval_off_run_is_served_too(tmp_path) -> None:
 
 @pytest.mark.parametrize(
     ("kwargs", "message"),
-    [({"max_message_bytes": 0}, "size limit must be in"), ({"api_key": " "}, "must not be empty")],
+    [
+        ({"max_message_bytes": 0}, "size limit must be in"),
+        ({"api_key": " "}, "must not be empty"),
+        ({"workers": 0}, "workers must be in 1..16"),
+    ],
 )
 def test_server_options_are_checked(served, kwargs, message) -> None:
     from raea.errors import UserError

@@ -22,6 +22,7 @@ coverage is measured in BENCHMARKS.md ("Retrieval quality").
 from __future__ import annotations
 
 import json
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -39,6 +40,16 @@ MAX_K = 1024
 SMALL_SUBSET = 4096
 """A filtered retrieval whose allowed set has at most this many fragments scores them all at once (the
 task filter of a generalist; same results as the general path, without its re-fetching)."""
+
+
+REFETCH_GROWTH = 4
+"""How much longer each re-search's candidate list is than the one before."""
+
+FEW_QUERIES = 4
+"""Batches of at most this many queries (a policy's control step) start with the list one re-search
+would fetch: a flat scan costs nearly the same for 128 candidates as for 32, and about half of a
+policy's steps needed the second scan for the diversity rule. The rule walks the candidates in rank
+order, so the longer first list keeps the same fragments."""
 
 
 @dataclass(frozen=True)
@@ -131,6 +142,7 @@ class Retriever:
             )
         self.bank, self.encoder, self.config = bank, encoder, config
         self._subsets: dict[tuple, tuple[np.ndarray, np.ndarray] | None] = {}
+        self._subsets_lock = threading.Lock()  # policy sessions on several server threads share it
 
     def query_vectors(
         self, *, instr_vec: np.ndarray | None = None, obs_vec: np.ndarray | None = None
@@ -210,6 +222,8 @@ class Retriever:
             return self._retrieve_subset(q, *subset, out_s, out_i)
         todo = np.arange(len(q))
         fetch = k if thr is None else k * self.config.overfetch
+        if thr is not None and len(q) <= FEW_QUERIES:
+            fetch *= REFETCH_GROWTH  # skips the second scan (see FEW_QUERIES)
         while len(todo):
             fetch = min(fetch, max(len(self.bank), 1))
             scores, ids = self.bank.search(q[todo], fetch, include=include, exclude=exclude)
@@ -221,7 +235,7 @@ class Retriever:
                 exhausted = ids[row, -1] < 0 or fetch >= len(self.bank)
                 if len(pos) < k and not exhausted:
                     again.append(b)
-            todo, fetch = np.asarray(again, dtype=np.int64), fetch * 4
+            todo, fetch = np.asarray(again, dtype=np.int64), fetch * REFETCH_GROWTH
         return out_s, out_i
 
     def _subset(self, include: Filter | None, exclude: Filter | None) -> tuple[np.ndarray, np.ndarray] | None:
@@ -230,16 +244,17 @@ class Retriever:
         if (include is None or include.is_empty()) and (exclude is None or exclude.is_empty()):
             return None
         key = (include, exclude, len(self.bank))
-        if key in self._subsets:
-            return self._subsets[key]
-        mask = self.bank.allowed(include, exclude)
-        found = None
-        if mask is not None and int(mask.sum()) <= SMALL_SUBSET:
-            rows = np.flatnonzero(mask)
-            found = rows, np.asarray(self.bank.vectors[rows], np.float32)
-        if len(self._subsets) >= 8:
-            self._subsets.pop(next(iter(self._subsets)))
-        self._subsets[key] = found
+        with self._subsets_lock:
+            if key in self._subsets:
+                return self._subsets[key]
+            mask = self.bank.allowed(include, exclude)
+            found = None
+            if mask is not None and int(mask.sum()) <= SMALL_SUBSET:
+                rows = np.flatnonzero(mask)
+                found = rows, np.asarray(self.bank.vectors[rows], np.float32)
+            if len(self._subsets) >= 8:
+                self._subsets.pop(next(iter(self._subsets)))
+            self._subsets[key] = found
         return found
 
     def _retrieve_subset(

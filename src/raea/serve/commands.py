@@ -39,9 +39,12 @@ class ServeCmd:
             (default: the run's camera names, "proprio" and "prompt").
         scope: retrieval scope override: "all", "task" (needs a task key) or "instruction" (the task
             inferred from the instruction); default: the run's.
-        max_message_mb: request size limit in MiB (larger messages close their connection).
-        threads: intra-op threads of the inference worker (torch and the ONNX encoders); 1 is fastest on
-            cores shared with other work.
+        max_message_mb: request size limit in MiB (a larger message is refused with a text frame; one
+            over 4 times the limit closes its connection unread).
+        threads: intra-op threads of each inference worker (torch and the ONNX encoders): 1 is fastest
+            on cores shared with other work; 2 cuts one client's latency on an idle 2-core machine.
+        workers: inference threads (1..16): sessions answered at once. More serve more robots on a
+            machine with spare cores (workers x threads should not exceed them).
         device: where the policy runs: cpu (default), cuda, cuda:N or auto.
         bank: memory bank to retrieve from instead of the run's bank_path.
     """
@@ -54,6 +57,7 @@ class ServeCmd:
     scope: str | None = None
     max_message_mb: float = 8.0
     threads: int = 1
+    workers: int = 1
     device: str = "cpu"
     bank: Path | None = None
 
@@ -121,7 +125,7 @@ def run_serve(cmd: ServeCmd) -> int:
     import asyncio
 
     from raea.device import resolve_device
-    from raea.serve.server import MAX_MESSAGE_BYTES_LIMIT, PolicyServer
+    from raea.serve.server import MAX_MESSAGE_BYTES_LIMIT, MAX_WORKERS, PolicyServer
 
     if not 1 <= cmd.port <= 65535:
         raise UserError(f"--port must be in 1..65535, got {cmd.port}")
@@ -130,6 +134,8 @@ def run_serve(cmd: ServeCmd) -> int:
         raise UserError(f"--max-message-mb must be in (0, {limit_mb}], got {cmd.max_message_mb}")
     if not 1 <= cmd.threads <= 64:
         raise UserError(f"--threads must be in 1..64, got {cmd.threads}")
+    if not 1 <= cmd.workers <= MAX_WORKERS:
+        raise UserError(f"--workers must be in 1..{MAX_WORKERS}, got {cmd.workers}")
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
     logging.getLogger("raea.serve").setLevel(logging.INFO)
     import torch
@@ -140,7 +146,7 @@ def run_serve(cmd: ServeCmd) -> int:
     )
     print(f"raea serve: loaded {cmd.policy}; warm-up request {served.warm_up():.0f} ms", file=sys.stderr)
     torch.set_num_threads(cmd.threads)  # loading an encoder may have set its own thread count
-    server = PolicyServer(served, cmd.api_key, int(cmd.max_message_mb * (1 << 20)))
+    server = PolicyServer(served, cmd.api_key, int(cmd.max_message_mb * (1 << 20)), workers=cmd.workers)
     print(
         f"raea serve: {cmd.policy} on ws://{cmd.host}:{cmd.port} (health: http://{cmd.host}:{cmd.port}/healthz"
         f"{', API key required' if cmd.api_key else ''})",

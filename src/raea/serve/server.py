@@ -10,13 +10,17 @@ The protocol is openpi's (``openpi_client.websocket_client_policy``):
    units, ``"server_timing"`` (ms), the session's ``"episode"`` bookkeeping, and the request's
    ``"request_id"`` when it had one.
 4. A failed request is answered with a text frame carrying the error; the session, the server and the
-   other sessions go on. A message over the size limit closes its connection (websocket close code 1009).
+   other sessions go on. So is a message over the size limit, up to :data:`OVERSIZE_READ_FACTOR` times
+   it; a bigger one is not read at all and closes its connection (websocket close code 1009, "message
+   too big"), so that no client can make the server buffer more than that.
 
 HTTP GET ``/healthz`` on the same port answers 200 ``ok``. With an API key set, a connection without the
 header ``Authorization: Api-Key KEY`` (what openpi-client sends for ``api_key=KEY``) or ``Api-Key: KEY``
-is refused with HTTP 401 (``/healthz`` stays open). Every session's inference runs on one worker thread,
-so two sessions never interleave inside the shared network, encoders or memory bank; the event loop keeps
-reading, answering pings and health checks meanwhile.
+is refused with HTTP 401 (``/healthz`` stays open). Inference runs on a pool of ``workers`` threads
+(default one); a session's requests are answered one after another (a connection reads its next
+message only after replying), while different sessions may run at once on different workers over the
+shared network, encoders and memory bank, whose compute (onnxruntime, FAISS, PyTorch) releases the GIL.
+The event loop keeps reading, answering pings and health checks meanwhile.
 """
 
 from __future__ import annotations
@@ -47,6 +51,13 @@ DEFAULT_MAX_MESSAGE_BYTES = 8 << 20
 MAX_MESSAGE_BYTES_LIMIT = 256 << 20
 """Largest request size limit ``--max-message-mb`` may set."""
 
+OVERSIZE_READ_FACTOR = 4
+"""Messages up to this many times the size limit are read and refused with a text frame (the session
+goes on); bigger ones close their connection unread (code 1009)."""
+
+MAX_WORKERS = 16
+"""Most inference threads ``workers`` may ask for."""
+
 HEALTH_PATH = "/healthz"
 
 
@@ -69,6 +80,8 @@ class PolicyServer:
         served: the policy and its key map.
         api_key: refuse connections without it (``None``: open).
         max_message_bytes: the request size limit (1 byte .. :data:`MAX_MESSAGE_BYTES_LIMIT`).
+        workers: inference threads (1 .. :data:`MAX_WORKERS`): more answer more sessions at once on a
+            machine with the cores for them.
     """
 
     def __init__(
@@ -76,16 +89,19 @@ class PolicyServer:
         served: ServedPolicy,
         api_key: str | None = None,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        workers: int = 1,
     ) -> None:
         if not 1 <= max_message_bytes <= MAX_MESSAGE_BYTES_LIMIT:
             raise UserError(
                 f"the message size limit must be in 1..{MAX_MESSAGE_BYTES_LIMIT} bytes, got {max_message_bytes}"
             )
+        if not 1 <= workers <= MAX_WORKERS:
+            raise UserError(f"the inference workers must be in 1..{MAX_WORKERS}, got {workers}")
         if api_key is not None and not api_key.strip():
             raise UserError("the API key must not be empty")
         self.served, self.api_key, self.max_message_bytes = served, api_key, max_message_bytes
         self._metadata = wire.pack(served.metadata())
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="raea-infer")
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="raea-infer")
         self.sessions = 0  # open connections
 
     def start(self, host: str, port: int) -> Any:
@@ -96,7 +112,7 @@ class PolicyServer:
             port,
             process_request=self._process_request,
             compression=None,
-            max_size=self.max_message_bytes,
+            max_size=self.max_message_bytes * OVERSIZE_READ_FACTOR,
             server_header="raea-serve",
         )
 

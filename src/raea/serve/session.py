@@ -11,7 +11,8 @@ observation only, as in the evaluation harness, because they go through the same
 request returns the actions the policy would execute before it reads the next observation (its
 ``n_action_steps``), in the robot's units.
 
-Sessions are not thread-safe; the server runs every session's inference on one worker thread.
+A session is not thread-safe: its requests must come one after another (the server answers a
+connection's request before reading its next). Different sessions may run at once on different threads.
 """
 
 from __future__ import annotations

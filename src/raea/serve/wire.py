@@ -67,7 +67,9 @@ def _pack_default(obj: Any) -> Any:
 def unpack(data: bytes, max_bytes: int) -> Any:
     """Decodes one request of at most ``max_bytes``; :class:`WireError` for anything malformed."""
     if len(data) > max_bytes:
-        raise WireError(f"request of {len(data)} bytes is over the limit of {max_bytes} bytes")
+        raise WireError(
+            f"request of {len(data)} bytes is over the limit of {max_bytes} bytes (raea serve --max-message-mb)"
+        )
     try:
         obj = msgpack.unpackb(
             data,
