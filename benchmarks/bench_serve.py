@@ -14,6 +14,8 @@ Three phases, each against a fresh ``raea serve --policy RUN`` process (its CPU 
   request is sent when they are done (a request every ``action_horizon / rate`` seconds). A reply that
   comes more than one control period after its slot is *late* (the robot would have held an action
   for a step); reported as ``late_replies`` with the control rate achieved.
+- ``--stagger``: each client starts its schedule at a random phase of its period (seeded by its index),
+  as independent robots would; without it every client sends in the same slots (the worst case).
 - ``--workers``: the server's inference threads (``raea serve --workers``).
 - ``restart``: ``--restart-clients`` clients at ``--rate`` Hz; the server is killed (SIGKILL) after
   ``--restart-after`` seconds and started again on the same port; each client reconnects (a new
@@ -142,8 +144,10 @@ class Client(threading.Thread):
         stop: threading.Event,
         reconnect: bool,
         chunked: bool = False,
+        phase: float = 0.0,
     ) -> None:
         super().__init__(daemon=True)
+        self.phase = phase  # fraction of the period the schedule starts late
         self.name_, self.url, self.period, self.instruction = name, url, 1.0 / rate, instruction
         self.stop, self.reconnect, self.chunked = stop, reconnect, chunked
         self.horizon = 1  # actions a reply carries (set from the metadata)
@@ -171,16 +175,17 @@ class Client(threading.Thread):
         self.horizon = int(meta["action_horizon"])
         period = self.period * self.horizon if self.chunked else self.period
         episode: int | None = None
-        start, i = time.perf_counter(), 0
+        start, i = time.perf_counter() + self.phase * period, 0
         while not self.stop.is_set():
             slot = start + i * period
             time.sleep(max(0.0, slot - time.perf_counter()))
             rid = f"{self.name_}-{i}"
             i += 1
             self.sent += 1
+            obs = request(meta, rng, self.instruction, rid)  # the robot's observation, before the clock
             t = time.perf_counter()
             try:
-                reply = client.infer(request(meta, rng, self.instruction, rid))
+                reply = client.infer(obs)
             except Exception as e:  # a dropped connection (the restart phase) or an error frame
                 self.failed += 1
                 self.errors.append(f"{type(e).__name__}: {str(e)[:100]}")
@@ -217,10 +222,12 @@ def run_clients(
     reconnect: bool = False,
     during: Any = None,
     chunked: bool = False,
+    stagger: bool = False,
 ) -> tuple[list[Client], float]:
     stop = threading.Event()
+    phases = np.random.default_rng(0).uniform(0, 1, n) if stagger else np.zeros(n)
     clients = [
-        Client(f"c{j}", url, rate, INSTRUCTIONS[j % len(INSTRUCTIONS)], stop, reconnect, chunked)
+        Client(f"c{j}", url, rate, INSTRUCTIONS[j % len(INSTRUCTIONS)], stop, reconnect, chunked, phases[j])
         for j in range(n)
     ]
     t0 = time.perf_counter()
@@ -247,6 +254,7 @@ def summary(clients: list[Client], wall: float) -> dict[str, Any]:
         "mixed_up": sum(c.mixed for c in clients),
         "rate_per_client_hz": round(replied / wall / len(clients), 2),
         "chunked": clients[0].chunked,
+        "staggered": bool(any(c.phase > 0 for c in clients)),
         "control_steps_per_client_hz": round(
             sum(c.replied * c.horizon for c in clients) / wall / len(clients), 2
         ),
@@ -277,7 +285,9 @@ def phase_concurrent(args: argparse.Namespace, port: int) -> dict[str, Any]:
     server = Server(args.run, port, args.threads, args.workers)
     cpu0, load0 = server.cpu_s(), os.getloadavg()
     url = f"ws://127.0.0.1:{port}"
-    clients, wall = run_clients(url, args.clients, args.rate, args.seconds, chunked=args.chunked)
+    clients, wall = run_clients(
+        url, args.clients, args.rate, args.seconds, chunked=args.chunked, stagger=args.stagger
+    )
     out = {
         **summary(clients, wall),
         "target_rate_hz": args.rate,
@@ -333,6 +343,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--chunked", action="store_true")
+    ap.add_argument("--stagger", action="store_true")
     ap.add_argument("--phases", default="single,concurrent,restart")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()

@@ -92,6 +92,7 @@ def test_serve_refuses_bad_options_in_one_line(world, tmp_path, capsys) -> None:
         (["--policy", str(run), "--max-message-mb", "0"], "--max-message-mb must be in"),
         (["--policy", str(run), "--port", "0"], "--port must be in 1..65535"),
         (["--policy", str(run), "--workers", "17"], "--workers must be in 1..16"),
+        (["--policy", str(run), "--torch-threads", "0"], "--torch-threads must be in 1..64"),
         (["--policy", str(tmp_path / "random")], "serves RAEA runs"),
     ]
     for args, message in cases:

@@ -145,7 +145,7 @@ class RAEAPolicy:
         """Behaviour-cloning loss of the generator on a contract batch."""
         return self.generator(batch)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def select_action(self, observation: Mapping[str, Any]) -> np.ndarray:
         """One raw action ``(action_dim,)`` float32 for an observation dict.
 
@@ -205,7 +205,7 @@ class RAEAPolicy:
             tokens = pooled[:, None, :]
         return np.asarray(pooled, np.float32), np.asarray(tokens, np.float32)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def predict_chunk(
         self, observation: Mapping[str, Any], instruction: str, first_frame: bool
     ) -> np.ndarray:

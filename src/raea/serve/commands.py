@@ -41,8 +41,10 @@ class ServeCmd:
             inferred from the instruction); default: the run's.
         max_message_mb: request size limit in MiB (a larger message is refused with a text frame; one
             over 4 times the limit closes its connection unread).
-        threads: intra-op threads of each inference worker (torch and the ONNX encoders): 1 is fastest
-            on cores shared with other work; 2 cuts one client's latency on an idle 2-core machine.
+        threads: onnxruntime threads of the image and text encoders: 1 is fastest on cores shared with
+            other work; 2 cuts one client's latency on an idle 2-core machine.
+        torch_threads: PyTorch intra-op threads of the generator on the CPU: 1 is fastest for the
+            default small generators (two threads doubled their time, from thread hand-offs).
         workers: inference threads (1..16): sessions answered at once. More serve more robots on a
             machine with spare cores (workers x threads should not exceed them).
         device: where the policy runs: cpu (default), cuda, cuda:N or auto.
@@ -57,6 +59,7 @@ class ServeCmd:
     scope: str | None = None
     max_message_mb: float = 8.0
     threads: int = 1
+    torch_threads: int = 1
     workers: int = 1
     device: str = "cpu"
     bank: Path | None = None
@@ -132,20 +135,21 @@ def run_serve(cmd: ServeCmd) -> int:
     limit_mb = MAX_MESSAGE_BYTES_LIMIT >> 20
     if not 0 < cmd.max_message_mb <= limit_mb:
         raise UserError(f"--max-message-mb must be in (0, {limit_mb}], got {cmd.max_message_mb}")
-    if not 1 <= cmd.threads <= 64:
-        raise UserError(f"--threads must be in 1..64, got {cmd.threads}")
+    for name, value in (("--threads", cmd.threads), ("--torch-threads", cmd.torch_threads)):
+        if not 1 <= value <= 64:
+            raise UserError(f"{name} must be in 1..64, got {value}")
     if not 1 <= cmd.workers <= MAX_WORKERS:
         raise UserError(f"--workers must be in 1..{MAX_WORKERS}, got {cmd.workers}")
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s", stream=sys.stderr)
     logging.getLogger("raea.serve").setLevel(logging.INFO)
     import torch
 
-    torch.set_num_threads(cmd.threads)
+    torch.set_num_threads(cmd.torch_threads)
     served = load_served(
         cmd.policy, cmd.keys, cmd.scope, resolve_device(cmd.device), cmd.bank, encoder_threads=cmd.threads
     )
     print(f"raea serve: loaded {cmd.policy}; warm-up request {served.warm_up():.0f} ms", file=sys.stderr)
-    torch.set_num_threads(cmd.threads)  # loading an encoder may have set its own thread count
+    torch.set_num_threads(cmd.torch_threads)  # loading an encoder may have set its own thread count
     server = PolicyServer(served, cmd.api_key, int(cmd.max_message_mb * (1 << 20)), workers=cmd.workers)
     print(
         f"raea serve: {cmd.policy} on ws://{cmd.host}:{cmd.port} (health: http://{cmd.host}:{cmd.port}/healthz"
