@@ -16,9 +16,10 @@ simulator.
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, Self, runtime_checkable
 
 import numpy as np
 
@@ -73,6 +74,53 @@ class Env(Protocol):
     def close(self) -> None:
         """Frees the renderer and the simulator."""
         ...
+
+
+class RenderedEnv(abc.ABC):
+    """What the MuJoCo environments share: the rendering switch, the seed check, the wrapped simulator
+    env (``unwrapped``) and the context manager that closes them.
+
+    A subclass sets ``task``, ``_env`` (the wrapped environment), ``_renderer`` (``None`` when built with
+    ``render=False``) and ``_render_enabled``, and defines ``close()``.
+    """
+
+    task: str
+    _env: Any
+    _renderer: Any
+    _render_enabled: bool
+
+    @property
+    def rendering(self) -> bool:
+        """Whether observations currently include images (and depth / point clouds when configured)."""
+        return self._render_enabled
+
+    def set_rendering(self, enabled: bool) -> None:
+        """Turns rendering on or off, e.g. for a fast state-only dry run; physics is unaffected."""
+        if enabled and self._renderer is None:
+            raise SimError(f"{self.task}: this env was built with render=False; it cannot render")
+        self._render_enabled = bool(enabled)
+
+    @property
+    def unwrapped(self) -> Any:
+        """The simulator's own environment object (for inspection)."""
+        return self._env
+
+    @staticmethod
+    def check_seed(seed: object) -> int:
+        """``seed`` as an int; :class:`SimError` unless it is a non-negative integer (not a bool)."""
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise SimError(f"seed must be a non-negative int, got {seed!r}")
+        return int(seed)
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Frees the renderer and the simulator."""
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 class Expert(Protocol):

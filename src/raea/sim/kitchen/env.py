@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from raea.sim.base import SimError
+from raea.sim.base import RenderedEnv, SimError
 from raea.sim.kitchen.expert import make_expert
 from raea.sim.kitchen.scene import Layout, draw_layout, free_camera
 from raea.sim.kitchen.tasks import (
@@ -93,7 +93,7 @@ def release_spare() -> None:
         _SPARE.pop().free()
 
 
-class KitchenEnv:
+class KitchenEnv(RenderedEnv):
     """One Franka Kitchen task with seeded, randomised resets, free cameras and a scripted expert.
 
     Args:
@@ -149,32 +149,15 @@ class KitchenEnv:
             self._renderer = self._sim.renderer(self.size)
 
     @property
-    def rendering(self) -> bool:
-        """Whether observations currently include images (and depth / point clouds when configured)."""
-        return self._render_enabled
-
-    def set_rendering(self, enabled: bool) -> None:
-        """Turns rendering on or off, e.g. for a fast state-only dry run; physics is unaffected."""
-        if enabled and self._renderer is None:
-            raise SimError(f"{self.task}: this env was built with render=False; it cannot render")
-        self._render_enabled = bool(enabled)
-
-    @property
-    def unwrapped(self) -> Any:
-        """The underlying gymnasium-robotics ``KitchenEnv`` (for inspection)."""
-        return self._env
-
-    @property
     def layout(self) -> np.ndarray:
         """The current episode's scene placement (:data:`LAYOUT_NAMES`)."""
         return self._layout.current.copy()
 
     def reset(self, seed: int) -> dict:
         """Resets to the kitchen's start, randomised from ``seed``; returns the observation dict."""
-        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-            raise SimError(f"seed must be a non-negative int, got {seed!r}")
+        seed = self.check_seed(seed)
         self._check_open()
-        self._seed, self._steps, self._reset_done = int(seed), 0, True
+        self._seed, self._steps, self._reset_done = seed, 0, True
         rng = np.random.default_rng(self._seed)
         layout = draw_layout(self.task, rng)
         arm = rng.uniform(-ARM_JOINT_RANGE, ARM_JOINT_RANGE, size=7)
@@ -232,12 +215,6 @@ class KitchenEnv:
     def _check_open(self) -> None:
         if self._sim is None:
             raise SimError(f"{self.task}: this env is closed")
-
-    def __enter__(self) -> KitchenEnv:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def _observe(self, gym_obs: np.ndarray) -> dict:
         state = np.concatenate([np.asarray(gym_obs, dtype=np.float64), self._layout.current]).astype(

@@ -17,7 +17,7 @@ import numpy as np
 
 from raea.errors import suggest
 from raea.schema import EmbodimentSpec
-from raea.sim.base import SimError
+from raea.sim.base import RenderedEnv, SimError
 
 # mujoco_render picks the GL backend before MuJoCo, which metaworld imports, is loaded
 # isort: off
@@ -116,7 +116,7 @@ class MetaWorldExpert:
         return np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
 
 
-class MetaWorldEnv:
+class MetaWorldEnv(RenderedEnv):
     """One Meta-World v3 task with seeded resets, upright camera images and a scripted expert.
 
     Args:
@@ -175,29 +175,11 @@ class MetaWorldEnv:
         env.max_path_length = MetaWorldEnv.max_steps
         return env
 
-    @property
-    def rendering(self) -> bool:
-        """Whether observations currently include images (and depth / point clouds when configured)."""
-        return self._render_enabled
-
-    def set_rendering(self, enabled: bool) -> None:
-        """Turns rendering on or off, e.g. for a fast state-only dry run; physics is unaffected."""
-        if enabled and self._renderer is None:
-            raise SimError(f"{self.task}: this env was built with render=False; it cannot render")
-        self._render_enabled = bool(enabled)
-
-    @property
-    def unwrapped(self) -> Any:
-        """The underlying Meta-World environment (for inspection)."""
-        return self._env
-
     def reset(self, seed: int) -> dict:
         """Resets to the task's own randomisation drawn from ``seed``; returns the observation dict."""
-        if not isinstance(seed, int | np.integer) or seed < 0:
-            raise SimError(f"seed must be a non-negative int, got {seed!r}")
-        self._seed, self._steps = int(seed), 0
+        self._seed, self._steps = self.check_seed(seed), 0
         self._expert.reset()
-        self._env.seed(int(seed))
+        self._env.seed(self._seed)
         state, _ = self._env.reset()
         if self._renderer is not None and not self._upside_down:
             self._upside_down = self._find_upside_down()
@@ -225,12 +207,6 @@ class MetaWorldEnv:
             self._renderer.close()
             self._renderer = None
         self._env.close()
-
-    def __enter__(self) -> MetaWorldEnv:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def _find_upside_down(self) -> dict[str, bool]:
         """A camera whose image-up axis points below the horizon renders upside-down (corner, corner2...)."""
