@@ -44,3 +44,14 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     assert precision and all(v == 1.0 for v in precision)  # the task filter: only the task's memory
     # rerunning skips every finished stage and cell
     assert main([*args, "--workers", "1"]) == 0
+    # --report-only writes the same report from the recorded cells, and runs nothing
+    full = (report / "REPORT.md").read_text().split("\n", 3)[3]  # after the dated header
+    before = sorted(str(p) for p in work.rglob("*"))
+    (report / "REPORT.md").unlink()
+    assert main([*args, "--report-only"]) == 0
+    assert (report / "REPORT.md").read_text().split("\n", 3)[3] == full
+    assert sorted(str(p) for p in work.rglob("*")) == before
+    assert main([*args, "--report-only", "--methods", "gen,bc"]) == 0
+    text = (report / "REPORT.md").read_text()
+    assert "| gen |" in text and "| bc |" in text and "| play |" not in text
+    assert main([*args, "--report-only", "--seeds", "7"]) == 2  # nothing recorded for that seed

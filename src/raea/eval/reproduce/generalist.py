@@ -489,6 +489,31 @@ def run(g: Generalist, report: Path, threads: int | None = None) -> Path:
     return path
 
 
+def rewrite_report(g: Generalist, report: Path) -> Path:
+    """The report written again from the cells recorded under ``report/cells`` that the preset's seeds,
+    N and methods cover (zero-shot cells at N = 0 included); nothing is run."""
+    from raea.eval.cells import load_cells
+    from raea.eval.reproduce.generalist_report import write_report
+
+    recorded = load_cells(report)
+    refs = [c for c in recorded if c.key.method in ("expert", "random") and c.key.task in g.heldout]
+    p = g.preset
+    cells = [
+        c
+        for c in recorded
+        if c.key.method in p.methods
+        and c.key.task in g.heldout
+        and c.key.train_seed in p.train_seeds
+        and (c.key.demos in p.demos or c.key.demos == 0)
+    ]
+    if not cells:
+        raise UserError(
+            f"{report}: no recorded cells of the methods {', '.join(p.methods)} at N in {list(p.demos)} "
+            f"and seeds {list(p.train_seeds)} (run the comparison first)"
+        )
+    return write_report(g, cells, refs, report)
+
+
 def resolve(suite: str, preset: str, work: Path | None, workers: int, **overrides: Any) -> Generalist:
     """The preset on ``suite`` with overrides (``None`` values keep the preset's)."""
     p = check_preset(preset)
@@ -523,6 +548,9 @@ class GeneralistCmd:
         ft_steps: override the fine-tune steps of ``gen-ft`` and ``mtbc-ft``.
         workers: processes for collection and rollouts.
         threads: torch threads of every training run (default: the trainer's).
+        report_only: rewrite the report from the cells recorded with it (``REPORT/cells``), for the
+            seeds, N and methods asked, running nothing (e.g. after a run was cut off, or after
+            methods were run by separate commands).
     """
 
     suite: str = "metaworld"
@@ -537,6 +565,7 @@ class GeneralistCmd:
     ft_steps: int | None = None
     workers: int = 2
     threads: int | None = None
+    report_only: bool = False
 
     def __post_init__(self) -> None:
         get_suite(self.suite)
@@ -585,7 +614,10 @@ def _split(spec: str | None) -> list[str]:
 def reproduce_generalist(cmd: GeneralistCmd) -> int:
     """The ``raea reproduce SUITE-generalist`` stage: every stage, then the report's text."""
     t0 = time.time()
-    path = run(cmd.resolved(), cmd.report_dir, cmd.threads)
+    if cmd.report_only:
+        path = rewrite_report(cmd.resolved(), cmd.report_dir)
+    else:
+        path = run(cmd.resolved(), cmd.report_dir, cmd.threads)
     print(path.read_text())
     print(f"[generalist] done in {(time.time() - t0) / 60:.1f} min; report {path}", file=sys.stderr)
     return 0
