@@ -48,8 +48,10 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     full = (report / "REPORT.md").read_text().split("\n", 3)[3]  # after the dated header
     before = sorted(str(p) for p in work.rglob("*"))
     (report / "REPORT.md").unlink()
-    assert main([*args, "--report-only"]) == 0
-    assert (report / "REPORT.md").read_text().split("\n", 3)[3] == full
+    assert main([*args, "--report-only", "--rollouts", "9"]) == 0
+    rewritten = (report / "REPORT.md").read_text()
+    assert rewritten.split("\n", 3)[3] == full  # the rollouts counted from the cells, not the flag
+    assert "Rewritten" in rewritten and "from cells measured" in rewritten
     assert sorted(str(p) for p in work.rglob("*")) == before
     assert main([*args, "--report-only", "--methods", "gen,bc"]) == 0
     text = (report / "REPORT.md").read_text()

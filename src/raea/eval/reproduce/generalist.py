@@ -511,7 +511,7 @@ def rewrite_report(g: Generalist, report: Path) -> Path:
             f"{report}: no recorded cells of the methods {', '.join(p.methods)} at N in {list(p.demos)} "
             f"and seeds {list(p.train_seeds)} (run the comparison first)"
         )
-    return write_report(g, cells, refs, report)
+    return write_report(g, cells, refs, report, rewritten=True)
 
 
 def resolve(suite: str, preset: str, work: Path | None, workers: int, **overrides: Any) -> Generalist:

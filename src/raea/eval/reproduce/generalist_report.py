@@ -172,20 +172,34 @@ def _videos(cells: Sequence[Any], work: Path, out: Path) -> list[str]:
     return ["## Videos", "", *lines, ""] if lines else []
 
 
-def write_report(g: Any, cells: Sequence[Any], refs: Sequence[Any], out: Path) -> Path:
-    """Writes ``out/REPORT.md`` (and the plot, and a few videos) from the cells; returns its path."""
+def write_report(
+    g: Any, cells: Sequence[Any], refs: Sequence[Any], out: Path, rewritten: bool = False
+) -> Path:
+    """Writes ``out/REPORT.md`` (and the plot, and a few videos) from the cells; returns its path.
+
+    ``rewritten``: the cells were recorded earlier (``--report-only``), perhaps on another machine: the
+    header gives when they were measured rather than naming this machine."""
     from raea.eval.reproduce.generalist import METHODS
 
     out.mkdir(parents=True, exist_ok=True)
     p, demos = g.preset, list(g.preset.demos)
     methods = [m for m in p.methods if any(_cells_at(cells, m, n) for n in demos)]
     seeds = sorted({c.key.train_seed for c in cells}) or list(p.train_seeds)
+    now = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    if rewritten:
+        finished = sorted(c.finished_at[:16].replace("T", " ") for c in cells if c.finished_at)
+        span = f" from cells measured {finished[0]} to {finished[-1]} UTC" if finished else ""
+        written = f"Rewritten {now}{span}."
+    else:
+        written = f"Written {now} on {describe_machine()}."
+    counts = sorted({c.n for c in cells})
+    rollouts = str(counts[0]) if len(counts) == 1 else f"{counts[0]}–{counts[-1]}" if counts else p.rollouts
     lines = [
         f"# A generalist that learns a new task from its memory: {g.spec.title}",
         "",
-        f"Written {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} on {describe_machine()}.",
+        written,
         f"Training tasks: {len(g.train_tasks)} ({p.train_tasks}), {p.train_episodes} demos each; held-out "
-        f"tasks (never in the training data): {', '.join(g.heldout)}. {p.rollouts} rollouts per task and "
+        f"tasks (never in the training data): {', '.join(g.heldout)}. {rollouts} rollouts per task and "
         f"training seed, the same starts for every method; training seeds finished: {seeds}.",
         "",
         "## Methods",
