@@ -1,5 +1,7 @@
 """The generator: both cross-attention readings, k = 0 = plain BC, padding invariance, save/load."""
 
+from dataclasses import replace
+
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
@@ -136,3 +138,54 @@ def test_fusion_gate_starts_as_plain_bc_and_opens(reading: str, tmp_path) -> Non
     assert float(torch.tanh(model.fusion.gate.detach()).abs().max()) > 0.1, model.fusion.gate
     with torch.no_grad():
         assert float(model(task.batch(10**6, 64))[0]) < 0.2
+
+
+def test_anchoring_interpolates_with_the_nearest_fragment_by_distance() -> None:
+    """REGENT's rule inside the generator: w = exp(-lambda * (1 - cos) / scale) on fragment slot 0."""
+    lam, scale = 2.0, 0.5
+    cfg = tiny_config(anchor_lambda=lam, anchor_scale=scale)
+    torch.manual_seed(0)
+    model = RAEAGenerator(cfg).eval()
+    plain = RAEAGenerator(replace(cfg, anchor_lambda=0.0)).eval()
+    plain.load_state_dict(model.state_dict())
+    batch = _batch(cfg)
+    nn_obs, nn_act = batch["ret_obs_vec"][:, 0], batch["anchor_actions"][:, : cfg.chunk]
+    # sample 0: the query is the fragment's observation (w = 1): the fragment's actions, exactly
+    batch["query_obs_vec"][0] = nn_obs[0] * 3.0
+    # sample 1: orthogonal (d = 1): w = exp(-lam / scale)
+    q = torch.randn(cfg.obs_dim)
+    batch["query_obs_vec"][1] = q - (q @ nn_obs[1]) / (nn_obs[1] @ nn_obs[1]) * nn_obs[1]
+    # sample 2: no fragment in slot 0: the prediction unchanged
+    batch["ret_valid"][2, 0] = False
+    # sample 3: the fragment's step 1 invalid: that step unchanged, step 0 anchored
+    batch["ret_step_mask"][3, 0, 1] = False
+    out, raw = model.predict(batch), plain.predict(batch)
+    dims = batch["action_mask"][0]
+    assert torch.allclose(out[0][:, dims], nn_act[0][:, dims], atol=1e-5)
+    w = torch.exp(torch.tensor(-lam / scale))
+    mix = w * nn_act[1] + (1 - w) * raw[1]
+    assert torch.allclose(out[1][:, dims], mix[:, dims], atol=1e-5)
+    assert torch.equal(out[1][:, ~dims], raw[1][:, ~dims])  # padded dims are never mixed
+    assert torch.equal(out[2], raw[2])
+    assert torch.equal(out[3, 1], raw[3, 1]) and not torch.equal(out[3, 0], raw[3, 0])
+    # the loss is on the mix: it trains
+    loss, _ = RAEAGenerator(cfg)(batch)
+    loss.backward()
+    assert torch.isfinite(loss)
+
+
+def test_anchoring_needs_its_query_vector_and_retrieval() -> None:
+    cfg = tiny_config(anchor_lambda=1.0)
+    batch = _batch(cfg)
+    del batch["anchor_actions"]
+    with pytest.raises(ValueError, match="anchor_actions"):
+        RAEAGenerator(cfg).predict(batch)
+    from raea.errors import UserError
+
+    with pytest.raises(UserError, match="k=0"):
+        tiny_config(k=0, anchor_lambda=1.0)
+    for bad in (-1.0, float("nan"), 1e4):
+        with pytest.raises(UserError, match="anchor_lambda"):
+            tiny_config(anchor_lambda=bad)
+    with pytest.raises(UserError, match="anchor_scale"):
+        tiny_config(anchor_lambda=1.0, anchor_scale=0.0)

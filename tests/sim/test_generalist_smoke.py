@@ -23,7 +23,19 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     args = ["reproduce", "toy-generalist", "--preset", "smoke", "--work", str(work), "--report", str(report)]
     assert main([*args, "--workers", "1"]) == 0
     text = (report / "REPORT.md").read_text()
-    for method in ("gen", "gen-instr", "gen-anchor", "gen-ft", "mtbc", "mtbc-ft", "bc", "raea", "play"):
+    methods = (
+        "gen",
+        "gen-instr",
+        "gen-anchor",
+        "gen-ft",
+        "gen-interp",
+        "mtbc",
+        "mtbc-ft",
+        "bc",
+        "raea",
+        "play",
+    )
+    for method in methods:
         assert f"| {method} |" in text, method
     assert "normalised return" in text and (report / "success_vs_n.png").is_file()
     # the memory of N = 2 holds the held-out task's two demos on top of the training tasks'
@@ -34,7 +46,13 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         gen["num_demos"] == 2 and gen["memory_tasks"] == ["reach-left"] and gen["retrieval_scope"] == "task"
     )
     cells = list((report / "cells").rglob("*.json"))
-    assert len(cells) == 2 * 8 + 1 + 2  # 8 methods at each N, zero-shot MT-BC once, expert and random
+    assert len(cells) == 2 * 9 + 1 + 2  # 9 methods at each N, zero-shot MT-BC once, expert and random
+    interp = json.loads((work / "runs" / "gen-interp" / "reach-left-2-seed0" / "config.json").read_text())
+    assert interp["generator"]["anchor_lambda"] > 0 and interp["init"]["path"].endswith("gen-interp/seed0")
+    # each network's training summary is kept with the report (the work folder is not)
+    assert {p.name for p in (report / "networks").iterdir()} == {
+        f"{kind}__seed-0.json" for kind in ("gen", "gen-interp", "mtbc")
+    }
     precision = [
         r["retrieval_precision"]
         for p in cells

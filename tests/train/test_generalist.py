@@ -163,6 +163,35 @@ def test_init_refusals(world, tmp_path) -> None:
         run_training(train_cmd(tmp_path, new, None, "nobank", init=base.out, steps=0), encoder=enc)
 
 
+def test_anchor_training_is_trained_in_and_kept_at_inference(world, tmp_path) -> None:
+    root, enc, demos, bank, _ = world
+    # lambda ~ 0: the nearest fragment gets (almost) all the weight, in training and at inference
+    cmd = train_cmd(root, demos, bank, "interp", anchor_training=1e-6, retrieval_scope="task", steps=2)
+    run_training(cmd, encoder=enc)
+    gen = json.loads((cmd.out / "config.json").read_text())["generator"]
+    assert gen["anchor_lambda"] == 1e-6
+    assert gen["anchor_scale"] == pytest.approx(distance_scale(MemoryBank.open(bank)))
+    policy = RAEAPolicy.from_pretrained(cmd.out, encoder=enc)
+    ep = make_episode("reach-v3", 9)
+    obs = {"images": {c: ep.images[c][3] for c in CAMS}, "proprio": ep.proprio[3], "task": "reach-v3"}
+    chunk = policy.predict_chunk(obs, "do reach-v3", first_frame=False)
+    assert policy.last_retrieved is not None
+    nearest = MemoryBank.open(bank).payload(policy.last_retrieved[:1])
+    np.testing.assert_allclose(chunk, nearest["actions"][0, : len(chunk), :4], rtol=1e-4, atol=1e-4)
+    with pytest.raises(UserError, match="do not anchor it again"):
+        RAEAPolicy.from_pretrained(cmd.out, encoder=enc, anchor=1.0)
+    for bad, match in (
+        ({"anchor_training": 0.0}, "--anchor-training must be in"),
+        ({"anchor_training": float("nan")}, "--anchor-training must be in"),
+        ({"anchor_training": 1.0, "anchor": 1.0}, "give one"),
+        ({"anchor_training": 1.0, "k": 0}, "needs --bank"),
+    ):
+        with pytest.raises(UserError, match=match):
+            train_cmd(tmp_path, demos, bank, "x", **bad)
+    with pytest.raises(UserError, match="needs --bank"):
+        train_cmd(tmp_path, demos, None, "x", anchor_training=1.0)
+
+
 def test_instruction_scope_infers_the_task_from_language(world) -> None:
     _, enc, _, bank, _ = world
     mb = MemoryBank.open(bank)

@@ -34,6 +34,8 @@ PROPRIO = "proprio"
 PROPRIO_MASK = "proprio_mask"
 PC_TOKENS = "pc_tokens"
 VIDEO_VEC = "video_vec"
+QUERY_OBS_VEC = "query_obs_vec"
+ANCHOR_ACTIONS = "anchor_actions"
 # the retrieved policies, in relevance order
 RET_INSTR_VEC = "ret_instr_vec"
 RET_OBS_VEC = "ret_obs_vec"
@@ -87,6 +89,8 @@ class Sample:
         proprio: ``(9,)`` padded raw proprio; proprio_mask: ``(9,)`` bool.
         pointcloud: ``(P, obs_dim)`` point-cloud depth-view vectors (``use_pointcloud`` configs).
         video: ``(F, V, obs_dim)`` pooled vectors of past frames, newest first (``video_frames`` configs).
+        query_obs: ``(obs_dim,)`` the step's pooled observation vector, camera mean (the retrieval query's;
+            ``anchored`` configs measure the distance to the nearest fragment with it).
         actions: ``(H, 9)`` padded raw target actions (training only); action_mask: ``(9,)`` bool;
             step_mask: ``(H,)`` bool, valid target steps.
     """
@@ -98,6 +102,7 @@ class Sample:
     proprio_mask: np.ndarray
     pointcloud: np.ndarray | None = None
     video: np.ndarray | None = None
+    query_obs: np.ndarray | None = None
     actions: np.ndarray | None = None
     action_mask: np.ndarray | None = None
     step_mask: np.ndarray | None = None
@@ -150,6 +155,10 @@ def collate(
         )
     if config.video_frames:
         out[VIDEO_VEC] = np.stack([_required(s.video, "video", config) for s in samples]).astype(np.float32)
+    if config.anchored:
+        out[QUERY_OBS_VEC] = np.stack([_required(s.query_obs, "query_obs", config) for s in samples]).astype(
+            np.float32
+        )
     if config.retrieval:
         assert retrieved is not None
         out.update(retrieved)
@@ -201,9 +210,17 @@ def query_inputs(
 
 
 def gather_retrieved(
-    bank: Any, ids: np.ndarray, normalizer: Normalizer, fallback_embodiment: str
+    bank: Any,
+    ids: np.ndarray,
+    normalizer: Normalizer,
+    fallback_embodiment: str,
+    anchor: Normalizer | None = None,
 ) -> dict[str, np.ndarray]:
-    """Bank payload of ``ids (B, k)`` in the batch contract's ``ret_*`` keys, actions/proprio normalised."""
+    """Bank payload of ``ids (B, k)`` in the batch contract's ``ret_*`` keys, actions/proprio normalised.
+
+    ``anchor``: the target actions' normaliser of an ``anchored`` generator: the first fragment's actions
+    are added under ``anchor_actions`` ``(B, L, 9)`` in the units of the generator's output (the ``ret_*``
+    actions are in the bank's)."""
     pay = bank.payload(ids)
     valid = pay["valid"]
     emb = np.where(valid, pay["embodiment"], fallback_embodiment)  # empty slots: any known stats
@@ -217,8 +234,12 @@ def gather_retrieved(
         RET_STEP_MASK: pay["step_mask"] & valid[..., None],
         RET_VALID: valid,
     }
+    if anchor is not None:
+        out[ANCHOR_ACTIONS] = anchor.normalize("action", pay["actions"][:, 0], emb[:, 0])
     for key in (RET_ACTIONS, RET_PROPRIO):
         out[key] = np.where(valid[..., None, None], out[key], 0.0).astype(np.float32)
+    if anchor is not None:
+        out[ANCHOR_ACTIONS] = np.where(valid[:, :1, None], out[ANCHOR_ACTIONS], 0.0).astype(np.float32)
     return out
 
 

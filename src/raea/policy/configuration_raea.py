@@ -98,6 +98,14 @@ class RAEAConfig:
             episode's first frame).
         video_stride: steps between those frames; the policy must predict every ``video_stride`` steps
             (``n_action_steps``), which is when it sees a frame.
+        anchor_lambda: REGENT's interpolation inside the generator (0 = off): the predicted chunk becomes
+            ``w * a_NN + (1 - w) * a_pred`` with ``a_NN`` the first retrieved fragment's actions (step h of
+            the chunk from the fragment's step h) and ``w = exp(-anchor_lambda * d / anchor_scale)``,
+            ``d = 1 - cos`` of the query's and the fragment's observation vectors. Training puts the loss
+            on the mix, so the network learns to correct the nearest demonstration rather than to replace
+            it. Needs ``k > 0`` and a bank of one embodiment (the fragment's normalised actions are mixed).
+        anchor_scale: the distance scale of ``anchor_lambda`` (the training bank's,
+            :func:`raea.policy.scope.distance_scale`).
     """
 
     d_model: int = 64
@@ -125,6 +133,8 @@ class RAEAConfig:
     pointcloud_views: int = 3
     video_frames: int = 0
     video_stride: int = 4
+    anchor_lambda: float = 0.0
+    anchor_scale: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("d_model", "n_heads", "fragment_length", "chunk", "n_cameras", "image_tokens"):
@@ -150,6 +160,15 @@ class RAEAConfig:
             raise UserError(f"sc_rates must be integers >= 1, got {list(self.sc_rates)} (bad: {bad})")
         if not 0.0 <= self.dropout < 1.0:
             raise UserError(f"dropout must be in [0, 1), got {self.dropout!r}")
+        if not 0.0 <= self.anchor_lambda <= 1000.0:  # NaN fails too
+            raise UserError(f"anchor_lambda must be in 0..1000 (0 = off), got {self.anchor_lambda!r}")
+        if not 0.0 < self.anchor_scale < float("inf"):
+            raise UserError(f"anchor_scale must be a positive finite number, got {self.anchor_scale!r}")
+        if self.anchor_lambda > 0 and self.k == 0:
+            raise UserError(
+                f"anchor_lambda={self.anchor_lambda} anchors the output to a retrieved fragment, but k=0 "
+                "retrieves none"
+            )
         check_choice("cross_attention", self.cross_attention, CROSS_ATTENTION_CHOICES)
         check_choice("status", self.status, STATUS_CHOICES)
         if not (self.use_instruction or self.use_observation or self.use_proprio):
@@ -174,6 +193,11 @@ class RAEAConfig:
     def retrieval(self) -> bool:
         """Whether the network has the retrieved-policy processor and fusion (``k > 0``)."""
         return self.k > 0
+
+    @property
+    def anchored(self) -> bool:
+        """Whether the output is interpolated with the nearest retrieved fragment's (``anchor_lambda``)."""
+        return self.anchor_lambda > 0
 
     def tokens_per_fragment(self) -> int:
         """Tokens one retrieved fragment contributes, policy token included."""

@@ -181,7 +181,27 @@ class RAEAGenerator(nn.Module):
         for blk in self.post_blocks:
             x = blk(x)
         readouts = x[:, -c.n_readouts :].flatten(1)  # (B, R*d)
-        return self.head(self.head_norm(readouts)).view(-1, c.chunk, MAX_DIM)  # (B, H, 9)
+        pred = self.head(self.head_norm(readouts)).view(-1, c.chunk, MAX_DIM)  # (B, H, 9)
+        return self.anchor(pred, batch) if c.anchored else pred
+
+    def anchor(self, pred: Tensor, batch: dict[str, Tensor]) -> Tensor:
+        """``pred`` ``(B, H, 9)`` interpolated with the first retrieved fragment's actions in the output's
+        units (``anchor_actions``; REGENT's rule, :attr:`RAEAConfig.anchor_lambda`); an empty slot or an
+        invalid step leaves it."""
+        c = self.config
+        q = batch[K.QUERY_OBS_VEC]  # (B, D)
+        nn_obs = batch[K.RET_OBS_VEC][:, 0]  # (B, D)
+        cos = torch.nn.functional.cosine_similarity(q, nn_obs, dim=-1, eps=1e-12)
+        w = torch.exp(-c.anchor_lambda * (1.0 - cos).clamp(min=0.0) / c.anchor_scale)
+        w = torch.where(batch[K.RET_VALID][:, 0].bool(), w, torch.zeros_like(w))  # (B,)
+        h = min(c.chunk, c.fragment_length)
+        use = (
+            batch[K.RET_STEP_MASK][:, 0, :h].bool()[..., None]
+            & batch[K.RET_ACTION_MASK][:, 0].bool()[:, None]
+        )
+        w = torch.where(use, w[:, None, None], torch.zeros_like(w)[:, None, None])  # (B, h, 9)
+        mixed = w * batch[K.ANCHOR_ACTIONS][:, :h] + (1.0 - w) * pred[:, :h]
+        return torch.cat([mixed, pred[:, h:]], dim=1)
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         """Behaviour-cloning loss (masked MSE) and an info dict."""
@@ -214,6 +234,7 @@ def check_batch(batch: dict[str, Tensor], config: RAEAConfig, *, with_target: bo
         + (list(K.TARGET_KEYS) if with_target else [])
     )
     keys += [K.PC_TOKENS] * config.use_pointcloud + [K.VIDEO_VEC] * (config.video_frames > 0)
+    keys += [K.QUERY_OBS_VEC, K.ANCHOR_ACTIONS] * config.anchored
     unused = {K.INSTR_VEC: not config.use_instruction, K.OBS_TOKENS: not config.use_observation}
     keys = [key for key in keys if not unused.get(key, False)]
     missing = [key for key in keys if key not in batch]
@@ -228,6 +249,8 @@ def check_batch(batch: dict[str, Tensor], config: RAEAConfig, *, with_target: bo
         K.PROPRIO_MASK: (B, MAX_DIM),
         K.PC_TOKENS: (B, config.pointcloud_views, config.obs_dim),
         K.VIDEO_VEC: (B, config.video_frames, V, config.obs_dim),
+        K.QUERY_OBS_VEC: (B, config.obs_dim),
+        K.ANCHOR_ACTIONS: (B, L, MAX_DIM),
         K.RET_INSTR_VEC: (B, k, config.instr_dim),
         K.RET_OBS_VEC: (B, k, config.obs_dim),
         K.RET_ACTIONS: (B, k, L, MAX_DIM),

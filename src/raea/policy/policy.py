@@ -111,6 +111,11 @@ class RAEAPolicy:
             mode = scope if scope is not None else str(self.run.get("retrieval_scope", "all"))
             self.scope = TaskScope(mode, retriever.bank, encoder.encoders["text"], include)
         self.anchor = check_anchor(anchor if anchor is not None else self.run.get("anchor"))
+        if self.anchor is not None and self.generator.config.anchored:
+            raise UserError(
+                f"anchor={self.anchor}: this generator was trained with its output anchored (lambda "
+                f"{self.generator.config.anchor_lambda}), which it keeps at inference; do not anchor it again"
+            )
         self._anchor_scale: float | None = None
         self.pooled_tokens = self.run.get("tokens", "spatial") == "pooled"
         hw = self.run.get("image_hw")
@@ -227,6 +232,7 @@ class RAEAPolicy:
             proprio_mask=pmask,
             pointcloud=self._pointcloud_tokens(observation) if c.use_pointcloud else None,
             video=self._video(pooled) if c.video_frames else None,
+            query_obs=pooled.mean(axis=0),
         )
         retrieved = None
         if c.retrieval:
@@ -309,7 +315,10 @@ class RAEAPolicy:
         _, ids = self.retriever.retrieve(query, include=include, exclude=self.exclude)
         self.last_retrieved = ids[0]
         self.retrieved_tasks += [str(t) for t in self.retriever.bank.payload(ids[0][ids[0] >= 0])["task"]]
-        return gather_retrieved(self.retriever.bank, ids, self.normalizer.retrieved(), self.embodiment.name)
+        anchor = self.normalizer if self.config.anchored else None
+        return gather_retrieved(
+            self.retriever.bank, ids, self.normalizer.retrieved(), self.embodiment.name, anchor
+        )
 
     # ------------------------------------------------------------------------------------------------
     # persistence

@@ -148,6 +148,7 @@ class DemoBatchSource:
                     video=f.pooled[video_indices(int(t), c.video_frames, c.video_stride)]
                     if c.video_frames
                     else None,
+                    query_obs=f.pooled[t].mean(axis=0) if c.anchored else None,
                     actions=f.actions[span],
                     action_mask=f.action_mask,
                     step_mask=np.arange(t, t + H) < f.length,
@@ -157,7 +158,10 @@ class DemoBatchSource:
         if c.retrieval:
             assert self.retriever is not None
             first = self.features[self.index[pick[0], 0]].embodiment
-            retrieved = gather_retrieved(self.retriever.bank, ret_ids, self.normalizer.retrieved(), first)
+            anchor = self.normalizer if c.anchored else None
+            retrieved = gather_retrieved(
+                self.retriever.bank, ret_ids, self.normalizer.retrieved(), first, anchor
+            )
         return collate(samples, c, self.normalizer, retrieved)
 
 

@@ -43,7 +43,7 @@ from raea.policy.configuration_raea import (
 )
 from raea.policy.modeling_raea import RAEAGenerator, param_count
 from raea.policy.persistence import bank_identity, save_generator
-from raea.policy.scope import SCOPES, check_anchor
+from raea.policy.scope import MAX_ANCHOR, SCOPES, check_anchor
 from raea.run import CONFIG_NAME, STATS_NAME, SUMMARY_NAME, RunConfig, write_run_config
 from raea.train.batches import DemoBatchSource
 from raea.train.features import TOKEN_MODES, dataset_fingerprint, demo_features, demo_normalizer
@@ -96,6 +96,11 @@ class TrainCmd:
         anchor: REGENT's output anchoring at inference, its lambda: the predicted actions are pulled
             toward the nearest retrieved fragment's, by exp(-lambda * d) for its distance d in units of
             the bank's distance scale (omit: off). Training is unchanged.
+        anchor_training: REGENT's interpolation trained in, its lambda: the generator's output is
+            ``w * a_NN + (1 - w) * a_pred`` for the nearest retrieved fragment (``w = exp(-lambda * d)``, d in
+            units of the bank's distance scale), the loss is on that mix, and the network keeps the rule at
+            inference: it learns to correct the nearest demonstration rather than to replace it (omit: off;
+            needs a bank of one embodiment; not with --anchor).
         method: the method label of the run (its evaluation cells' key; default: "raea" with
             retrieval, "raea-noretrieval" without).
         instruction: instruction modality (paper Table 2): "text" (default), "audio" (spoken by espeak-ng,
@@ -143,6 +148,7 @@ class TrainCmd:
     tokens: str = "spatial"
     init: Path | None = None
     anchor: float | None = None
+    anchor_training: float | None = None
     method: str | None = None
     instruction: str = "text"
     observation: str = "image"
@@ -192,6 +198,15 @@ class TrainCmd:
             check_choice("--retrieval-scope", self.retrieval_scope, SCOPES)
         check_choice("--tokens", self.tokens, TOKEN_MODES)
         check_anchor(self.anchor)
+        if self.anchor_training is not None and not 0.0 < self.anchor_training <= MAX_ANCHOR:
+            raise UserError(f"--anchor-training must be in (0, {MAX_ANCHOR:g}], got {self.anchor_training}")
+        if self.anchor is not None and self.anchor_training is not None:
+            raise UserError(
+                "--anchor and --anchor-training both anchor the output: a network trained with the rule "
+                "keeps it at inference; give one"
+            )
+        if self.anchor_training is not None and (self.k == 0 or self.bank is None):
+            raise UserError("--anchor-training anchors to a retrieved fragment: it needs --bank and --k >= 1")
         if self.method is not None and not METHOD_LABEL.fullmatch(self.method):
             raise UserError(f"--method must be 1-40 letters, digits, '-' or '_', got {self.method!r}")
         if self.lr is not None and not 0.0 < self.lr < 10.0:
@@ -243,6 +258,7 @@ INIT_FIELDS = (
     "layers",
     "tokens",
     "cameras",
+    "anchor_training",
 )
 """``raea train`` options that ``--init RUN`` takes from RUN (the network's shape and inputs)."""
 
@@ -309,7 +325,22 @@ def _generator_config(cmd: TrainCmd, features: list, bank: Any | None, cameras: 
         pointcloud_views=int(features[0].pointcloud.shape[1]) if "pointcloud" in observation else 3,
         video_frames=cmd.video_frames if "video" in observation else 0,
         video_stride=cmd.chunk,
+        anchor_lambda=float(cmd.anchor_training or 0.0) if bank is not None else 0.0,
+        anchor_scale=_anchor_scale(cmd, bank) if cmd.anchor_training and bank is not None else 1.0,
     )
+
+
+def _anchor_scale(cmd: TrainCmd, bank: Any) -> float:
+    """``--anchor-training``'s distance scale: the bank's (a bank of one robot)."""
+    from raea.policy.scope import distance_scale
+
+    robots = sorted(bank.embodiments())
+    if len(robots) > 1:
+        raise UserError(
+            f"--anchor-training mixes the nearest fragment's actions into the output, but the bank "
+            f"{str(cmd.bank)!r} holds several robots {robots}: their actions are not this robot's commands"
+        )
+    return distance_scale(bank)
 
 
 def _select_tasks(cmd: TrainCmd, dataset: EpisodeSource) -> set[str]:

@@ -9,7 +9,8 @@ then every method rolls out from the same starts:
 
 - ``gen``: the generalist, the N demos in its memory, zero gradient steps, retrieving from the task's
   memory (task filter); ``gen-instr``: the same, the task inferred from the instruction (instruction
-  similarity); ``gen-anchor``: ``gen`` with REGENT's output anchoring;
+  similarity); ``gen-anchor``: ``gen`` with REGENT's output anchoring at inference only;
+  ``gen-interp``: a generalist trained with that interpolation in its output (the loss on the mix);
 - ``gen-ft``: the generalist briefly fine-tuned on the N demos;
 - ``mtbc``: multi-task BC, zero-shot (it never saw the demos; evaluated once, N = 0); ``mtbc-ft``:
   fine-tuned on the N demos;
@@ -44,6 +45,10 @@ METHODS: dict[str, str] = {
     "gen-instr": "the same, retrieval restricted to the task inferred from the instruction",
     "gen-anchor": "gen with REGENT's output anchoring",
     "gen-ft": "the generalist fine-tuned on the N demos",
+    "gen-interp": (
+        "the generalist trained with REGENT's interpolation (its output mixed with the nearest retrieved "
+        "fragment's actions, the loss on the mix), the N demos in its memory, zero gradient steps"
+    ),
     "mtbc": "multi-task BC (the generalist's network, retrieval off), zero-shot: it never saw the demos",
     "mtbc-ft": "multi-task BC fine-tuned on the N demos",
     "bc": "per-task BC trained on the N demos (the retrieval-off network of raea reproduce)",
@@ -51,6 +56,22 @@ METHODS: dict[str, str] = {
     "play": "retrieve-and-play: the nearest fragment of the task's N demos, its actions played",
 }
 """Method label -> what it is (the report's legend)."""
+
+
+KIND: dict[str, str] = {
+    "gen": "gen",
+    "gen-instr": "gen",
+    "gen-anchor": "gen",
+    "gen-ft": "gen",
+    "gen-interp": "gen-interp",
+    "mtbc": "mtbc",
+    "mtbc-ft": "mtbc",
+}
+"""Method -> the generalist network it runs (trained once per seed under ``WORK/KIND/seedS``)."""
+
+INTERP = 1.0
+"""``gen-interp``'s lambda (BENCHMARKS.md: chosen on the training bank so that a training sample's nearest
+fragment of another demo gets about half the weight)."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +91,7 @@ class GeneralistPreset:
         fragment_length, stride: the bank's fragments (8 steps every 4: half the retrieved tokens of the
             default 16, which a many-task training run pays for at every step).
         anchor: the anchoring lambda of ``gen-anchor``.
+        interp: the interpolation lambda ``gen-interp`` is trained with.
         return_steps: steps of the episode return (REGENT's 100-step Meta-World episodes).
         max_steps: rollout step limit (``None`` = the suite's).
         videos: rollout videos per cell.
@@ -91,6 +113,7 @@ class GeneralistPreset:
     fragment_length: int = 8
     stride: int = 4
     anchor: float = 10.0
+    interp: float = INTERP
     return_steps: int = 100
     max_steps: int | None = None
     videos: int = 1
@@ -288,36 +311,46 @@ def banks(g: Generalist) -> None:
         _mark(g, grown)
 
 
-def train_generalists(g: Generalist, seed: int, threads: int | None = None) -> None:
-    """The generalist and multi-task BC of ``seed`` (resumable, like any ``raea train``)."""
-    from raea.train.commands import TrainCmd, run_training
+def train_generalists(g: Generalist, seed: int, report: Path, threads: int | None = None) -> None:
+    """The generalist networks of ``seed`` the methods need (resumable, like any ``raea train``); each
+    one's training summary is kept with the report."""
+    from raea.atomic import write_json_atomic
+    from raea.eval.reproduce.generalist_report import network_record
 
     p = g.preset
-    for kind, extra in (("gen", {}), ("mtbc", {"k": 0})):
-        if not _wanted(p.methods, kind):
+    networks: tuple[tuple[str, str, dict[str, Any]], ...] = (
+        ("gen", "the generalist", {}),
+        ("gen-interp", "the generalist with REGENT's interpolation", {"anchor_training": p.interp}),
+        ("mtbc", "multi-task BC", {"k": 0}),
+    )
+    for kind, name, extra in networks:
+        if not any(KIND.get(m) == kind for m in p.methods):
             continue
         out = g.generalist(kind, seed)
-        if (out / DONE).exists():
-            continue
-        _log(f"train the {'generalist' if kind == 'gen' else 'multi-task BC'}, seed {seed} -> {out}")
-        options = {**p.gen, **extra, **({"threads": threads} if threads else {})}
-        cmd = TrainCmd(
-            demos=g.work / "demos" / "train",
-            out=out,
-            bank=g.bank() if kind == "gen" else None,
-            seed=seed,
-            steps=p.gen_steps,
-            val_demos=g.work / "demos" / "val",
-            method=kind,
-            progress=False,
-            **options,
-        )
-        run_training(cmd)
-        (out / DONE).write_text(_now())
+        if not (out / DONE).exists():
+            _log(f"train {name}, seed {seed} -> {out}")
+            _train_network(g, kind, seed, extra, threads)
+        summary = json.loads((out / "train_summary.json").read_text())
+        write_json_atomic(network_record(report, kind, seed), summary)
 
 
-def _wanted(methods: Sequence[str], kind: str) -> bool:
-    return any(m == kind or m.startswith(kind + "-") for m in methods)
+def _train_network(g: Generalist, kind: str, seed: int, extra: dict[str, Any], threads: int | None) -> None:
+    from raea.train.commands import TrainCmd, run_training
+
+    p, out = g.preset, g.generalist(kind, seed)
+    cmd = TrainCmd(
+        demos=g.work / "demos" / "train",
+        out=out,
+        bank=g.bank() if kind != "mtbc" else None,
+        seed=seed,
+        steps=p.gen_steps,
+        val_demos=g.work / "demos" / "val",
+        method=kind,
+        progress=False,
+        **{**p.gen, **extra, **({"threads": threads} if threads else {})},
+    )
+    run_training(cmd)
+    (out / DONE).write_text(_now())
 
 
 def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
@@ -339,10 +372,10 @@ def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
         from raea.baselines.play import build_play
 
         build_play(g.bank(job.demos), demos, job.run, scope="task", seed=job.seed)
-    elif m in ("gen", "gen-instr", "gen-anchor"):
+    elif m in ("gen", "gen-instr", "gen-anchor", "gen-interp"):
         scope = "instruction" if m == "gen-instr" else "task"
         anchor = p.anchor if m == "gen-anchor" else None
-        init = g.generalist("gen", job.seed)
+        init = g.generalist(KIND[m], job.seed)
         cmd = TrainCmd(
             demos=demos,
             out=job.run,
@@ -476,7 +509,7 @@ def run(g: Generalist, report: Path, threads: int | None = None) -> Path:
     cells: list = []
     path = report / "REPORT.md"
     for seed in g.preset.train_seeds:
-        train_generalists(g, seed, threads)
+        train_generalists(g, seed, report, threads)
         jobs = g.jobs(seed)
         for i, n in enumerate(g.preset.demos):  # zero-shot MT-BC (N = 0) goes with the first N
             group = [j for j in jobs if j.demos == n or (i == 0 and j.demos == 0)]

@@ -132,11 +132,18 @@ def _plot(g: Any, cells: Sequence[Any], refs: Sequence[Any], path: Path) -> bool
     return True
 
 
-def _training(g: Any) -> list[str]:
+def network_record(out: Path, kind: str, seed: int) -> Path:
+    """Where the report keeps a generalist network's training summary (the work folder is not kept)."""
+    return out / "networks" / f"{kind}__seed-{seed}.json"
+
+
+def _training(g: Any, out: Path) -> list[str]:
     lines = []
-    for kind in ("gen", "mtbc"):
+    for kind in ("gen", "gen-interp", "mtbc"):
         for seed in g.preset.train_seeds:
-            path = g.generalist(kind, seed) / "train_summary.json"
+            path = network_record(out, kind, seed)
+            if not path.is_file():
+                path = g.generalist(kind, seed) / "train_summary.json"
             if path.is_file():
                 s = json.loads(path.read_text())
                 lines.append(
@@ -249,7 +256,7 @@ def write_report(
         lines.append("")
     if _plot(g, cells, refs, out / "success_vs_n.png"):
         lines += ["![success against N](success_vs_n.png)", ""]
-    lines += _training(g)
+    lines += _training(g, out)
     lines += _videos(cells, g.work, out)
     path = out / "REPORT.md"
     path.write_text("\n".join(lines) + "\n")
