@@ -69,7 +69,7 @@ KIND: dict[str, str] = {
 }
 """Method -> the generalist network it runs (trained once per seed under ``WORK/KIND/seedS``)."""
 
-INTERP = 1.0
+INTERP = 1.5
 """``gen-interp``'s lambda (BENCHMARKS.md: chosen on the training bank so that a training sample's nearest
 fragment of another demo gets about half the weight)."""
 
