@@ -77,13 +77,20 @@ TASK_COLOURS = {
 }
 
 
-def make_episode(task: str, k: int, T: int = 20, source: str = "synth", emb: EmbodimentSpec = EMB) -> Episode:
-    """Episode ``k`` of ``task``: images in the task's colour with a moving bright square; actions
-    ``a[t, j] = 1000 * k + 10 * t + j`` so every fragment's payload is checkable."""
+def make_episode(
+    task: str,
+    k: int,
+    T: int = 20,
+    source: str = "synth",
+    emb: EmbodimentSpec = EMB,
+    cams: Sequence[str] = CAMS,
+) -> Episode:
+    """Episode ``k`` of ``task`` seen by ``cams``: images in the task's colour with a moving bright square;
+    actions ``a[t, j] = 1000 * k + 10 * t + j`` so every fragment's payload is checkable."""
     rng = np.random.default_rng(zlib.crc32(f"{source}/{task}/{k}".encode()))
     colour = np.asarray(TASK_COLOURS.get(task, (128, 128, 128)), np.uint8)
     images = {}
-    for c, cam in enumerate(CAMS):
+    for c, cam in enumerate(cams):
         img = np.broadcast_to(colour, (T, SIZE, SIZE, 3)).copy()
         for t in range(T):
             y = (t + 3 * c + k) % (SIZE - 4)
@@ -107,8 +114,12 @@ class ListSource:
 
     def __init__(self, episodes: list[Episode]) -> None:
         self.episodes = episodes
-        self.cameras = list(CAMS)
+        self.cameras = list(episodes[0].cameras) if episodes else list(CAMS)
         self.loads = 0
+
+    @property
+    def embodiment(self) -> EmbodimentSpec:
+        return self.episodes[0].embodiment if self.episodes else EMB
 
     def __len__(self) -> int:
         return len(self.episodes)

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from bank_synth import EMB2, ListSource, fake_encoder, make_episode, toy_source
+from bank_synth import CAMS, EMB2, ListSource, fake_encoder, make_episode, toy_source
 
 from raea.bank import BankError, BuildConfig, Filter, IndexConfig, MemoryBank, build_bank, verify_bank
 from raea.bank.build import encode_fragments
@@ -122,6 +122,40 @@ def test_append_source_and_filters(tmp_path):
     assert set(bank.payload(ids[ids >= 0])["embodiment"]) == {"toy-arm-2"}
     with pytest.raises(BankError, match="Did you mean 'hammer-v3'"):
         bank.search(q, 5, include=Filter(tasks={"hamer-v3"}))
+
+
+def test_each_robot_is_encoded_with_its_own_cameras(tmp_path):
+    """A bank of two robots whose cameras have different names: each robot's fragments are encoded from
+    its own cameras (recorded per robot), so either robot's query finds the other's fragments."""
+    root = tmp_path / "b"
+    franka = ("front", "side")
+    arm = ListSource([make_episode("hammer-v3", k, 8, source="arm") for k in range(2)])
+    other = ListSource(
+        [make_episode("hammer-v3", k, 8, source="franka", emb=EMB2, cams=franka) for k in range(2)]
+    )
+    m = build_bank(root, [("a", arm), ("f", other)], fake_encoder(), CFG, progress=False)
+    assert m["cameras"] == list(CAMS)
+    assert m["embodiment_cameras"] == {"toy-arm": list(CAMS), "toy-arm-2": list(franka)}
+    bank = MemoryBank.open(root)
+    assert len(bank) == 4 * 3 and bank.embodiments() == {"toy-arm", "toy-arm-2"}
+    # the same pictures under other camera names give the same memory vectors
+    p = bank.payload(np.arange(len(bank)))
+    a, f = np.flatnonzero(p["source"] == "arm"), np.flatnonzero(p["source"] == "franka")
+    np.testing.assert_allclose(p["obs_vec"][a], p["obs_vec"][f], atol=1e-6)
+    np.testing.assert_allclose(bank.vectors[a], bank.vectors[f], atol=1e-6)
+    # a robot keeps its cameras: a later source of it without them is refused, naming the camera
+    wrong = ListSource([make_episode("hammer-v3", 5, 8, source="franka", emb=EMB2)])
+    with pytest.raises(BankError, match="no camera 'front'.*'toy-arm-2'"):
+        build_bank(root, [("w", wrong)], fake_encoder(), CFG, progress=False)
+    # cameras asked for explicitly must be every source's
+    with pytest.raises(BankError, match="no camera 'corner'"):
+        build_bank(
+            tmp_path / "c",
+            [("a", arm), ("f", other)],
+            fake_encoder(),
+            BuildConfig(fragment_length=4, stride=2, cameras=CAMS),
+            progress=False,
+        )
 
 
 def test_refuses_other_encoder_or_fragment_parameters(tmp_path):

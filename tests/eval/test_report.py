@@ -17,7 +17,7 @@ def _cell(method: str, task: str, seed: int, successes: int, n: int = 10, demos:
     return CellResult(CellKey("metaworld", task, demos, seed, method), params, recs, "run")
 
 
-def _report(tmp_path: Path, cells: list[CellResult], progress=None) -> str:
+def _report(tmp_path: Path, cells: list[CellResult], progress=None, methods=("raea", "bc")) -> str:
     preset = resolve("metaworld", PRESETS["pilot"])
     out = tmp_path / "report"
     path = write_report(
@@ -26,7 +26,7 @@ def _report(tmp_path: Path, cells: list[CellResult], progress=None) -> str:
         spec=get_suite("metaworld"),
         work=tmp_path,
         out=out,
-        main_methods=("raea", "bc"),
+        main_methods=methods,
         ablations=ABLATIONS,
         notes=METHOD_NOTES,
         progress=progress,
@@ -150,3 +150,26 @@ def test_ablation_table_uses_the_training_seeds_the_variants_have(tmp_path):
     assert "30.0 [" in row and "60.0" not in row
     main = next(line for line in text.split("## Ablation")[0].splitlines() if line.startswith("| raea |"))
     assert "60.0 ± 42.4 [" in main  # the main table keeps both seeds
+
+
+def test_the_share_of_the_robots_own_fragments_is_reported_only_when_a_bank_crosses_robots(tmp_path):
+    def cell(method: str, shares: list[float | None]) -> CellResult:
+        params = CellParams(len(shares), (0,), "x", 500, ("corner",), 64)
+        recs = tuple(
+            RolloutRecord(0, r, 1_000_000_000 + r, False, 10, "go", 0.1, None, 0.0, None, s)
+            for r, s in enumerate(shares)
+        )
+        return CellResult(CellKey("metaworld", "hammer-v3", 10, 0, method), params, recs, "run")
+
+    one_robot = [cell("raea", [1.0, 1.0]), cell("bc", [None, None])]
+    assert "Which robots" not in _report(tmp_path, one_robot)
+    methods = ("raea", "raea-all-robots", "bc")
+    assert "Which robots" not in _report(
+        tmp_path, [*one_robot, cell("raea-all-robots", [1.0])], None, methods
+    )
+    text = _report(tmp_path, [*one_robot, cell("raea-all-robots", [0.5, 1.0])], None, methods)
+    section = text.split("## Which robots' fragments were retrieved")[1].split("##")[0]
+    assert "`raea`: 100.0% of the evaluated robot's own" in section
+    assert "`raea-all-robots`: 75.0%" in section and "`bc`" not in section
+    back = CellResult.from_dict(cell("raea-all-robots", [0.25]).to_dict())
+    assert back.retrieval_own_robot == 0.25

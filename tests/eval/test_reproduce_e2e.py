@@ -7,6 +7,7 @@ then runs it again to check that nothing finished is redone.
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import pytest
 
@@ -282,3 +283,51 @@ def test_training_workers_start_with_one_blas_thread(tmp_path, monkeypatch):
     assert trained == ["a", "b"]
     assert seen == [{"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}]
     assert os.environ["OMP_NUM_THREADS"] == "2" and "OPENBLAS_NUM_THREADS" not in os.environ  # restored
+
+
+def test_a_suite_whose_every_task_is_evaluated_gets_a_bank_per_task_and_one_of_every_robot(
+    tmp_path, monkeypatch
+):
+    """Franka Kitchen's five tasks are all evaluated: each task's bank holds the other four (never
+    itself); ``raea-all-robots`` adds every Meta-World task, seen by as many cameras at the same size."""
+    import raea.bank.commands
+    import raea.sim.collect
+    import raea.train.commands
+    from raea.eval.reproduce import stages
+
+    collected: list = []
+    built: list = []
+    monkeypatch.setattr(raea.sim.collect, "run_collect", lambda cmd: collected.append(cmd) or 0)
+    monkeypatch.setattr(raea.bank.commands, "BuildCmd", lambda **kw: kw)
+    monkeypatch.setattr(raea.bank.commands, "run_build", built.append)
+    r = resolve("kitchen", PRESETS["pilot"], methods=("raea", "raea-all-robots", "bc"))
+    assert r.leave_one_out and set(r.tasks) == set(r.bank_tasks) and r.robot_suites == ("metaworld",)
+    stages.collect_stage(r, tmp_path, workers=2)
+    robot = [c for c in collected if c.suite == "metaworld"]
+    assert len(robot) == 1 and robot[0].tasks == "all" and robot[0].size == r.size
+    assert robot[0].cameras == "corner,topview" and robot[0].episodes == r.bank_episodes
+    banks = {b["out"]: b["source"] for b in built}
+    assert len(banks) == 2 * len(r.tasks)
+    for task in r.tasks:
+        own = banks[r.bank_dir(tmp_path, task)]
+        assert len(own) == 4 and tmp_path / "bank-demos-by-task" / task not in own
+        assert banks[r.bank_dir(tmp_path, task, robots=True)] == (*own, tmp_path / "bank-demos-metaworld")
+    trained: list = []
+    monkeypatch.setattr(raea.train.commands, "TrainCmd", lambda **kw: SimpleNamespace(**kw))
+    monkeypatch.setattr(raea.train.commands, "run_training", trained.append)
+    monkeypatch.setattr(stages, "_label", lambda *a: None)
+    for method in ("raea", "raea-all-robots", "bc"):
+        job = stages.Job(method, "microwave", 10, 0, tmp_path / method)
+        job.run.mkdir()
+        stages.train_job(r, tmp_path, job, threads=1)
+    assert [t.bank for t in trained] == [
+        tmp_path / "banks" / "bank-without-microwave",
+        tmp_path / "banks" / "bank-robots-without-microwave",
+        None,
+    ]
+    # Meta-World keeps one shared bank of its 45 other tasks; with no other robot registered, the
+    # cross-robot method is refused by name
+    assert not resolve("metaworld", PRESETS["paper"]).leave_one_out
+    monkeypatch.setattr(stages, "suite_names", lambda: ["kitchen"])
+    with pytest.raises(UserError, match="raea-all-robots retrieves from other robots"):
+        resolve("kitchen", PRESETS["pilot"], methods=("raea-all-robots",))

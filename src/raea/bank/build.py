@@ -43,7 +43,8 @@ class BuildConfig:
         fragment_length: steps per fragment (``L``).
         stride: steps between fragment starts.
         cameras: cameras whose keyframes are encoded (mean of per-camera vectors); ``None`` = every camera of
-            the first episode (then fixed for the bank).
+            the first dataset (then fixed for the bank; another robot's dataset without them is encoded with
+            its own cameras, :func:`source_cameras`).
         batch_size: fragments encoded per batch.
         commit_every: fragments per committed segment (commits happen at episode boundaries).
         index: FAISS index parameters.
@@ -94,16 +95,21 @@ class _Pending:
     """Fragments of whole episodes waiting to be committed; encoded every ``batch_size`` fragments so that
     the episodes' frames can be freed early."""
 
-    def __init__(self, writer: BankWriter, cameras: list[str], fingerprints: dict) -> None:
-        self.writer, self.cameras, self.fingerprints = writer, cameras, fingerprints
+    def __init__(self, writer: BankWriter, fingerprints: dict) -> None:
+        self.writer, self.fingerprints = writer, fingerprints
+        self.cameras: list[str] = []
         self.raw: list[Fragment] = []
         self.done: list[Fragment] = []
         self.keys: list[str] = []
         self.arrays: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self.episodes: list[EpisodeInfo] = []
 
-    def add(self, ep: Episode, key: str) -> None:
+    def add(self, ep: Episode, key: str, cameras: list[str]) -> None:
+        """Queues ``ep``'s fragments, their keyframes taken from ``cameras`` (its robot's)."""
         cfg = self.writer.config
+        if cameras != self.cameras:
+            self.encode()  # a batch is encoded with one set of cameras
+            self.cameras = cameras
         fragments = make_fragments(ep, cfg.fragment_length, cfg.stride, cameras=self.cameras)
         self.raw += fragments
         self.keys += [key] * len(fragments)
@@ -136,15 +142,41 @@ def _write(
     writer: BankWriter,
     sources: Sequence[tuple[str, EpisodeSource]],
     todo: list[tuple[str, int, str]],
-    cameras: list[str],
     fingerprints: dict | None,
     progress: bool,
+    explicit: bool = False,
 ) -> None:
     by_name = dict(sources)
-    pending = _Pending(writer, cameras, fingerprints or {})
+    cams = {name: source_cameras(writer.manifest, name, ds, explicit) for name, ds in sources}
+    pending = _Pending(writer, fingerprints or {})
     for name, i, key in tqdm(todo, desc=f"bank -> {writer.root}", unit="episode", disable=not progress):
-        pending.add(by_name[name].load_episode(i, cameras=cameras), key)
+        pending.add(by_name[name].load_episode(i, cameras=cams[name]), key, cams[name])
     pending.commit()
+
+
+def source_cameras(manifest: dict, name: str, ds: EpisodeSource, explicit: bool = False) -> list[str]:
+    """The cameras whose keyframes encode ``ds``'s episodes in the bank of ``manifest`` (recorded there
+    under ``embodiment_cameras``, by robot).
+
+    A bank may hold several robots (paper §3.3), each seen by its own cameras; the memory vector is the
+    mean over a fragment's cameras, so fragments of different robots stay comparable. A robot keeps the
+    cameras it was first encoded with; a new robot takes the bank's cameras (``manifest["cameras"]``)
+    where it has them, else, unless those were asked for explicitly, all of its own.
+
+    Raises:
+        BankError: the source lacks the cameras its robot (or the ``explicit`` request) needs.
+    """
+    own = list(ds.cameras) or (list(ds.load_episode(0).cameras) if len(ds) else [])
+    robot = ds.embodiment.name
+    recorded = manifest.setdefault("embodiment_cameras", {})
+    want = recorded.get(robot) or list(manifest["cameras"])
+    missing = [c for c in want if c not in own]
+    if missing and (robot in recorded or explicit or not own):
+        whose = f"the bank's robot {robot!r}" if robot in recorded else "the bank"
+        raise BankError(f"{name}: has no camera {missing[0]!r}, which {whose} encodes; its cameras are {own}")
+    cameras = own if missing else want
+    recorded[robot] = cameras
+    return cameras
 
 
 def _episodes(sources: Sequence[tuple[str, EpisodeSource]]) -> list[tuple[str, int, str]]:
@@ -190,7 +222,7 @@ def build_bank(
     try:
         every = _episodes(sources)
         todo = [e for e in every if e[2] not in writer.committed]
-        _write(writer, sources, todo, cameras, fingerprints, progress)
+        _write(writer, sources, todo, fingerprints, progress, explicit=bool(config.cameras))
         manifest = writer.finish()
     except BaseException:
         if writer.created and not writer.manifest["segments"]:
@@ -237,7 +269,7 @@ def add_episodes(
             raise BankError(
                 f"{len(dupes)} episode(s) are already in the bank {bank} (e.g. episode {i} of {name}); nothing was added"
             )
-        _write(writer, sources, todo, list(manifest["cameras"]), fingerprints, progress)
+        _write(writer, sources, todo, fingerprints, progress)
         return writer.finish(reindex=False)
     finally:
         writer.close()

@@ -252,8 +252,10 @@ def run_info(cmd: InfoCmd) -> int:
     print(f"projection  seed {m['encoder']['seed']}   checksum {m['encoder']['projection_checksum'][:16]}")
     for name, s in sorted(m["sources"].items()):
         print(f"source      {name}: {s['episodes']} episodes, {s['fragments']} fragments")
+    seen_by = m.get("embodiment_cameras") or {}
     for name, e in sorted(m["embodiments"].items()):
-        print(f"embodiment  {name}: {e['fragments']} fragments")
+        cams = f", cameras {', '.join(seen_by[name])}" if name in seen_by else ""
+        print(f"embodiment  {name}: {e['fragments']} fragments{cams}")
     for task, n in sorted(m["tasks"].items()):
         print(f"task        {task}: {n} fragments")
     return 0

@@ -129,6 +129,8 @@ class RolloutRecord:
         retrieval_precision: for a retrieving policy, the share of its retrieved fragments that belong to
             the evaluated task (``None`` for a policy that retrieves nothing).
         episode_return: the env's rewards summed over the cell's ``return_steps`` first steps (or ``None``).
+        retrieval_own_robot: for a retrieving policy, the share of its retrieved fragments that come from
+            the evaluated robot (its embodiment), the rest from the bank's other robots.
     """
 
     seed_index: int
@@ -141,6 +143,7 @@ class RolloutRecord:
     video: str | None = None
     retrieval_precision: float | None = None
     episode_return: float | None = None
+    retrieval_own_robot: float | None = None
 
 
 @dataclass(frozen=True)
@@ -169,6 +172,12 @@ class CellResult:
     def retrieval_precision(self) -> float | None:
         """Mean share of retrieved fragments from the evaluated task over the rollouts (``None``: none)."""
         values = [r.retrieval_precision for r in self.rollouts if r.retrieval_precision is not None]
+        return sum(values) / len(values) if values else None
+
+    @property
+    def retrieval_own_robot(self) -> float | None:
+        """Mean share of retrieved fragments from the evaluated robot over the rollouts (``None``: none)."""
+        values = [r.retrieval_own_robot for r in self.rollouts if r.retrieval_own_robot is not None]
         return sum(values) / len(values) if values else None
 
     @property

@@ -40,7 +40,8 @@ ENVS_PER_WORKER = 8
 @dataclass(frozen=True)
 class RolloutOutcome:
     """Outcome of one rollout: success flag, steps taken, wall time, (if recorded) tiled frames, and for a
-    retrieving policy the share of its retrieved fragments that belong to the rollout's task."""
+    retrieving policy the share of its retrieved fragments that belong to the rollout's task, and the share
+    that come from its own robot."""
 
     success: bool
     steps: int
@@ -48,6 +49,7 @@ class RolloutOutcome:
     frames: list[np.ndarray] | None
     retrieval_precision: float | None = None
     episode_return: float | None = None
+    retrieval_own_robot: float | None = None
 
 
 def run_episode(
@@ -113,8 +115,11 @@ def run_episode(
         frames.append(tile_cameras(obs["images"], video_cameras))
     retrieved = getattr(policy, "retrieved_tasks", None)
     precision = sum(t == task for t in retrieved) / len(retrieved) if retrieved else None
+    robots = getattr(policy, "retrieved_robots", None)
+    robot = getattr(getattr(policy, "embodiment", None), "name", None)
+    own = sum(e == robot for e in robots) / len(robots) if robots else None
     seconds = time.perf_counter() - start
-    return RolloutOutcome(success, steps, seconds, frames, precision, total if return_steps else None)
+    return RolloutOutcome(success, steps, seconds, frames, precision, total if return_steps else None, own)
 
 
 @dataclass(frozen=True)
@@ -211,6 +216,7 @@ class _Worker:
             job.video_rel if record else None,
             ep.retrieval_precision,
             ep.episode_return,
+            ep.retrieval_own_robot,
         )
 
     def close(self) -> None:

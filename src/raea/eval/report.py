@@ -145,6 +145,23 @@ def _verdict(
     return lines
 
 
+def _robots(cells: Sequence[Any], methods: Sequence[str]) -> list[str]:
+    """For a bank of several robots: the share of each method's retrieved fragments that are the evaluated
+    robot's own (the rest are other robots'), over its rollouts; nothing when every bank holds one robot."""
+    shares = {
+        m: [v for c in cells if c.key.method == m and (v := c.retrieval_own_robot) is not None]
+        for m in methods
+    }
+    if all(v == 1.0 for values in shares.values() for v in values):
+        return []
+    lines = [
+        f"- `{m}`: {100 * sum(values) / len(values):.1f}% of the evaluated robot's own"
+        for m, values in shares.items()
+        if values
+    ]
+    return ["## Which robots' fragments were retrieved", "", *lines, ""]
+
+
 def _multiplicity(comparisons: Sequence[Comparison]) -> list[str]:
     """A warning that many comparisons each at 95% find some difference by chance, and which ones pass a
     Bonferroni correction of the paired (McNemar) test."""
@@ -268,6 +285,7 @@ def write_report(
         "",
         *(_verdict(by_start, demos_list, main_methods) or ["- not enough cells yet"]),
         "",
+        *_robots(cells, main_methods),
     ]
     ablation_comparisons: list[Comparison] = []
     if demos_list:

@@ -136,6 +136,7 @@ class RAEAPolicy:
         self._last_instruction: str | None = None
         self.last_retrieved: np.ndarray | None = None
         self.retrieved_tasks: list[str] = []  # the task of every fragment retrieved since reset
+        self.retrieved_robots: list[str] = []  # ... and its embodiment
         self._step = 0  # steps since reset
         self._pooled: dict[int, np.ndarray] = {}  # step -> pooled (V, 1280) of the frames seen ("video")
 
@@ -314,7 +315,9 @@ class RAEAPolicy:
         query = self.retriever.query_vectors(**inputs)
         _, ids = self.retriever.retrieve(query, include=include, exclude=self.exclude)
         self.last_retrieved = ids[0]
-        self.retrieved_tasks += [str(t) for t in self.retriever.bank.payload(ids[0][ids[0] >= 0])["task"]]
+        pay = self.retriever.bank.payload(ids[0][ids[0] >= 0])
+        self.retrieved_tasks += [str(t) for t in pay["task"]]
+        self.retrieved_robots += [str(e) for e in pay["embodiment"]]
         anchor = self.normalizer if self.config.anchored else None
         return gather_retrieved(
             self.retriever.bank, ids, self.normalizer.retrieved(), self.embodiment.name, anchor

@@ -75,6 +75,7 @@ class Session:
             raise
         out = np.stack(actions).astype(np.float32)
         self.policy.retrieved_tasks.clear()  # kept for evaluation's retrieval precision; unbounded here
+        self.policy.retrieved_robots.clear()
         self.step += len(out)
         return Reply(out, new, self.episode, self.step, (time.perf_counter() - start) * 1e3)
 

@@ -23,12 +23,15 @@ class Method:
         bank: it retrieves from the reproduction's memory bank.
         train: ``TrainCmd`` fields it sets (e.g. ``{"k": 0}``, ``{"status": "no_proprio"}``).
         note: what it changes against ``raea`` (the report's legend).
+        robots: that bank also holds every other registered robot's demos (paper Table 4's "all
+            embodiments"; the evaluated robot's own bank tasks as for ``raea``).
     """
 
     stage: str
     bank: bool = False
     train: Mapping[str, Any] = field(default_factory=dict)
     note: str = ""
+    robots: bool = False
 
     @property
     def pointcloud(self) -> bool:
@@ -44,6 +47,13 @@ METHODS: dict[str, Method] = {
         "instruction: text; observation: image",
     ),
     "bc": Method("train", train={"k": 0}, note="retrieval off; observation: image"),
+    # paper Table 4: a bank of every robot against the evaluated robot's own
+    "raea-all-robots": Method(
+        "train",
+        bank=True,
+        robots=True,
+        note="bank: the evaluated robot's other tasks and every task of the other simulators' robots",
+    ),
     "mlp": Method("mlp"),
     "vinn": Method("vinn"),
     # paper Table 3: what the retrieved policies carry

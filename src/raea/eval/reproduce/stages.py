@@ -20,7 +20,7 @@ from typing import Any
 
 from raea.errors import UserError
 from raea.eval.reproduce.presets import METHODS, Preset, check_method
-from raea.sim.base import SuiteSpec, get_suite
+from raea.sim.base import SuiteSpec, get_suite, suite_names
 
 DONE_MARKER = ".reproduce-done"
 """Written into a run folder once its training finished and it was labelled; a rerun skips it."""
@@ -31,7 +31,13 @@ class Reproduction:
     """A preset made concrete for one suite: what is collected, trained and evaluated.
 
     Attributes are those of :class:`~raea.eval.reproduce.presets.Preset`, with task sets resolved to
-    tasks and ``cameras``, ``size`` and ``max_steps`` resolved against the suite.
+    tasks and ``cameras``, ``size`` and ``max_steps`` resolved against the suite, and:
+
+    Attributes:
+        leave_one_out: every task is evaluated (a suite of few tasks, Franka Kitchen's five): the bank
+            tasks are all of them, and each evaluated task gets its own bank of the others.
+        robot_suites: the other simulators (robots) whose demos of every task join the bank of the
+            methods that retrieve across robots (``raea-all-robots``, paper Table 4).
     """
 
     suite: str
@@ -49,10 +55,17 @@ class Reproduction:
     ablation_seeds: int = 0
     steps: int | None = None
     train: dict[str, Any] = field(default_factory=dict)
+    leave_one_out: bool = False
+    robot_suites: tuple[str, ...] = ()
 
     @property
     def spec(self) -> SuiteSpec:
         return get_suite(self.suite)
+
+    def bank_dir(self, work: Path, task: str, robots: bool = False) -> Path:
+        """The bank that a run on ``task`` retrieves from: of this robot only, or of every robot."""
+        name = "bank-robots" if robots else "bank"
+        return work / "banks" / f"{name}-without-{task}" if self.leave_one_out else work / name
 
 
 def resolve(suite: str, preset: Preset, **overrides: Any) -> Reproduction:
@@ -72,6 +85,9 @@ def resolve(suite: str, preset: Preset, **overrides: Any) -> Reproduction:
         tasks = tuple(spec.resolve_tasks(overrides.pop("tasks")))
     others = [t for t in spec.tasks if t not in tasks]
     bank = task_set(preset.bank_tasks, others) if preset.bank_tasks else tuple(others)
+    leave_one_out = not bank
+    if leave_one_out:
+        bank = tuple(spec.tasks)
     r = Reproduction(
         suite=spec.name,
         tasks=tasks,
@@ -90,10 +106,22 @@ def resolve(suite: str, preset: Preset, **overrides: Any) -> Reproduction:
         train=dict(preset.train),
     )
     r = replace(r, **{k: v for k, v in overrides.items() if v is not None})
-    for m in (*r.methods, *r.ablations):
-        check_method(m)
+    r = replace(r, leave_one_out=leave_one_out)
+    across = [m for m in (*r.methods, *r.ablations) if check_method(m).robots]
+    if across:
+        robots = tuple(
+            n
+            for n in suite_names()
+            if n != spec.name and get_suite(n).embodiment.name != spec.embodiment.name
+        )
+        if not robots:
+            raise UserError(
+                f"{across[0]} retrieves from other robots' demos, but no simulator of another robot is "
+                f"registered (known: {', '.join(suite_names())})"
+            )
+        r = replace(r, robot_suites=robots)
     leaked = sorted(set(r.bank_tasks) & set(r.tasks))
-    if leaked:
+    if leaked and not r.leave_one_out:
         raise UserError(f"the bank would hold evaluated task(s) {leaked}: remove them from the bank's tasks")
     return r
 
@@ -169,19 +197,38 @@ def collect_stage(r: Reproduction, work: Path, workers: int) -> None:
                         **common,
                     )
                 )
-    bank_demos = work / "bank-demos"
-    collect(
-        CollectCmd(
-            spec.name,
-            ",".join(r.bank_tasks),
-            bank_demos,
-            episodes=r.bank_episodes,
-            seed=spec.seed_bases.bank,
-            **common,
+    # the bank's demos: one dataset, or one per task where each evaluated task's bank leaves it out
+    by_task = {t: work / "bank-demos-by-task" / t for t in r.bank_tasks} if r.leave_one_out else {}
+    for tasks, out in by_task.items() if by_task else [(",".join(r.bank_tasks), work / "bank-demos")]:
+        collect(
+            CollectCmd(spec.name, tasks, out, episodes=r.bank_episodes, seed=spec.seed_bases.bank, **common)
         )
-    )
-    print(f"\n[reproduce] bank build {bank_demos} -> {work / 'bank'}", file=sys.stderr, flush=True)
-    run_build(BuildCmd(source=(bank_demos,), out=work / "bank"))
+    robot_demos = []  # every task of each other robot, seen by as many of its own cameras, at this size
+    for name in r.robot_suites:
+        other = get_suite(name)
+        out = work / f"bank-demos-{name}"
+        cameras = ",".join(other.default_cameras[: len(r.cameras)])
+        seed = other.seed_bases.bank
+        collect(
+            CollectCmd(
+                name, "all", out, episodes=r.bank_episodes, seed=seed, **{**common, "cameras": cameras}
+            )
+        )
+        robot_demos.append(out)
+
+    def build(out: Path, sources: Sequence[Path]) -> None:
+        print(
+            f"\n[reproduce] bank build {', '.join(map(str, sources))} -> {out}", file=sys.stderr, flush=True
+        )
+        run_build(BuildCmd(source=tuple(sources), out=out))
+
+    for robots in (False, True) if r.robot_suites else (False,):
+        extra = robot_demos if robots else []
+        if r.leave_one_out:
+            for task in r.tasks:
+                build(r.bank_dir(work, task, robots), [d for t, d in by_task.items() if t != task] + extra)
+        else:
+            build(r.bank_dir(work, "", robots), [work / "bank-demos", *extra])
 
 
 def train_job(r: Reproduction, work: Path, job: Job, threads: int | None) -> None:
@@ -201,7 +248,7 @@ def train_job(r: Reproduction, work: Path, job: Job, threads: int | None) -> Non
         options: dict[str, Any] = {**r.train, **method.train}
         if threads is not None:
             options["threads"] = threads
-        bank = work / "bank" if method.bank else None
+        bank = r.bank_dir(work, job.task, method.robots) if method.bank else None
         run_training(TrainCmd(demos=demos, out=job.run, bank=bank, seed=job.seed, steps=r.steps, **options))
     elif method.stage == "mlp":
         from raea.baselines.commands import MLPCommand
