@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from bank_synth import CAMS, EMB, SIZE, fake_encoder, make_episode
+from bank_synth import CAMS, EMB, EMB2, SIZE, fake_encoder, make_episode
 
 from raea.bank import MemoryBank
 from raea.bank import commands as bank_commands
@@ -24,18 +24,20 @@ from raea.datasets import LeRobotWriter
 PROG = "raea bank"
 
 
-def write_dataset(root: Path, tasks: list[str], per_task: int, source: str) -> Path:
+def write_dataset(
+    root: Path, tasks: list[str], per_task: int, source: str, emb=EMB, cams: tuple[str, ...] = CAMS
+) -> Path:
     with LeRobotWriter(
         root,
-        embodiment=EMB,
+        embodiment=emb,
         fps=80.0,
         robot_type="toy",
         source=source,
-        cameras={c: (SIZE, SIZE) for c in CAMS},
+        cameras={c: (SIZE, SIZE) for c in cams},
     ) as w:
         for t in tasks:
             for k in range(per_task):
-                w.add_episode(make_episode(t, k, T=12, source=source))
+                w.add_episode(make_episode(t, k, T=12, source=source, emb=emb, cams=cams))
     return root
 
 
@@ -83,6 +85,35 @@ def test_build_two_sources_info_verify_query(datasets, tmp_path, fake_loader, ca
     excl = ["query", "--bank", str(bank), "--text", "do the hammer-v3 task", "--exclude-task", "hammer-v3"]
     assert main(["bank", *excl]) == 0
     assert "hammer-v3" not in capsys.readouterr().out  # the leakage guard
+
+
+def test_a_bank_of_two_robots_with_their_own_cameras(datasets, tmp_path, fake_loader, capsys):
+    a, _ = datasets
+    other = write_dataset(tmp_path / "f", ["hammer-v3"], 2, "franka", emb=EMB2, cams=("front",))
+    bank = tmp_path / "bank"
+    assert main(["bank", "build", "--source", str(a), "--source", str(other), "--out", str(bank)]) == 0
+    capsys.readouterr()
+    assert main(["bank", "info", "--bank", str(bank)]) == 0
+    info = capsys.readouterr().out
+    assert f"embodiment  toy-arm: 4 fragments, cameras {', '.join(CAMS)}" in info
+    assert "embodiment  toy-arm-2: 2 fragments, cameras front" in info
+    q = [
+        "query",
+        "--bank",
+        str(bank),
+        "--text",
+        "do the hammer-v3 task",
+        "--k",
+        "3",
+        "--no-diversity",
+        "--embodiment",
+        "toy-arm",
+    ]
+    assert main(["bank", *q]) == 0
+    rows = capsys.readouterr().out.strip().splitlines()[1:]
+    assert len(rows) == 3 and all(" toy-arm " in r and "synth-a" in r for r in rows)
+    assert main(["bank", *q[:-1], "toy-arm-3"]) == 2
+    assert "embodiments not in the bank: 'toy-arm-3'" in capsys.readouterr().err
 
 
 def test_build_resumes_and_appends_without_duplicates(datasets, tmp_path, fake_loader):

@@ -32,6 +32,7 @@ class _Image:
 
 class _Source:
     cameras = ["corner"]
+    embodiment = EMB
 
     def __init__(self, tasks):
         rng = np.random.default_rng(0)

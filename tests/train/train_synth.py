@@ -98,6 +98,7 @@ def write_demos(root: Path, task: str = "drawer-open-v3", n: int = 3, T: int = 1
 class ListSource:
     def __init__(self, episodes: list[Episode]) -> None:
         self.episodes, self.cameras = episodes, list(CAMS)
+        self.embodiment = episodes[0].embodiment  # every robot here is seen by the same cameras
 
     def __len__(self) -> int:
         return len(self.episodes)

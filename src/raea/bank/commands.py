@@ -149,6 +149,8 @@ class QueryCmd:
     """Plain top-k (turn off the diversity rule)."""
     exclude_task: tuple[str, ...] = ()
     """Tasks never to return."""
+    embodiment: tuple[str, ...] = ()
+    """Return only fragments of these robots (embodiment names, as ``raea bank info`` lists them)."""
 
     def __post_init__(self) -> None:
         _folder("--bank", self.bank)
@@ -325,7 +327,8 @@ def run_query(cmd: QueryCmd) -> int:
     )
     retriever = Retriever(bank, encoder, cfg)
     exclude = Filter(tasks=frozenset(cmd.exclude_task)) if cmd.exclude_task else None
-    scores, ids = retriever.retrieve(_query_features(cmd, encoder, bank), exclude=exclude)
+    include = Filter(embodiments=frozenset(cmd.embodiment)) if cmd.embodiment else None
+    scores, ids = retriever.retrieve(_query_features(cmd, encoder, bank), include=include, exclude=exclude)
     p = bank.payload(ids[0])
     print(f"{'rank':>4}  {'score':>7}  {'task':<32} {'embodiment':<20} {'source':<16} {'episode':<32} start")
     for r in range(ids.shape[1]):
