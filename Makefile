@@ -12,7 +12,7 @@ export MUJOCO_GL ?= egl
 export HF_HUB_OFFLINE := 1
 export TOKENIZERS_PARALLELISM := false
 
-.PHONY: install quickstart test lint slow-test
+.PHONY: install quickstart test lint slow-test install-maniskill test-maniskill
 
 install:
 	bash scripts/install.sh
@@ -31,3 +31,11 @@ test: lint
 
 slow-test: install
 	$(PY) -m pytest -m slow -q
+
+# ManiSkill3 in its own environment (.venv-maniskill, numpy < 2 for its motion planner) with a private
+# software Vulkan driver; its tests there (the main environment skips them)
+install-maniskill: install
+	bash scripts/install-maniskill.sh
+
+test-maniskill: install-maniskill
+	.venv-maniskill/bin/python -m pytest -q tests/sim/test_maniskill.py tests/sim/test_registry.py

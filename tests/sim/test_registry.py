@@ -18,7 +18,16 @@ import pytest
 import toy_suite
 
 from raea.cli import main
-from raea.sim.base import REGISTRY, SimError, SuiteSpec, get_suite, register_suite, unregister_suite
+from raea.sim.base import (
+    REGISTRY,
+    SimError,
+    SimUnavailable,
+    SuiteSpec,
+    get_suite,
+    register_suite,
+    suite_available,
+    unregister_suite,
+)
 
 SRC = Path(__file__).resolve().parents[2] / "src" / "raea"
 
@@ -31,13 +40,22 @@ def toy():
 
 
 def _suites() -> list[SuiteSpec]:
-    out = []
-    for name in REGISTRY:
-        try:
-            out.append(get_suite(name))
-        except ImportError as e:  # a suite whose simulator is not installed here
-            pytest.skip(f"suite {name!r} cannot load: {e}")
-    return [*out, toy_suite.SUITE]
+    """The registered suites installed in this environment (ManiSkill has its own), and the toy suite."""
+    return [*(get_suite(n) for n in REGISTRY if suite_available(n)), toy_suite.SUITE]
+
+
+def test_a_suite_that_is_not_installed_says_how_to_install_it(monkeypatch) -> None:
+    import importlib.util
+
+    from raea.sim.maniskill import runtime
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(runtime, "_DONE", [])
+    monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: None if n == "mani_skill" else real(n, *a))
+    monkeypatch.setattr("raea.sim.base._LOADED", {})
+    with pytest.raises(SimUnavailable, match="make install-maniskill"):
+        get_suite("maniskill")
+    assert not suite_available("maniskill")
 
 
 @pytest.mark.parametrize("spec", _suites(), ids=lambda s: s.name)
@@ -93,6 +111,8 @@ def _suite_words(spec: SuiteSpec, seeds: bool) -> set[str]:
 def test_no_module_outside_a_suite_names_its_tasks_cameras_or_seeds() -> None:
     leaks = []
     for name in REGISTRY:
+        if not suite_available(name):
+            continue
         spec = get_suite(name)
         home = SRC / "sim" / name
         for path in SRC.rglob("*.py"):

@@ -31,6 +31,10 @@ class SimError(UserError):
     """An unknown suite, task or camera, or a bad simulator setting; the message names the value."""
 
 
+class SimUnavailable(SimError):
+    """A registered simulator whose packages are not installed in this environment."""
+
+
 @runtime_checkable
 class Env(Protocol):
     """One task of one simulator, reset from a seed.
@@ -305,9 +309,19 @@ def _kitchen() -> SuiteSpec:
     return SUITE
 
 
+def _maniskill() -> SuiteSpec:
+    from raea.sim.maniskill.runtime import setup
+
+    setup()  # SimUnavailable (with the install command) where ManiSkill is not installed
+    from raea.sim.maniskill import SUITE
+
+    return SUITE
+
+
 REGISTRY: dict[str, Callable[[], SuiteSpec]] = {
     "metaworld": _metaworld,
     "kitchen": _kitchen,
+    "maniskill": _maniskill,
 }
 """Suite name -> a function that imports the simulator and returns its :class:`SuiteSpec`."""
 
@@ -330,6 +344,15 @@ def get_suite(name: str) -> SuiteSpec:
     if name not in _LOADED:
         _LOADED[name] = REGISTRY[name]()
     return _LOADED[name]
+
+
+def suite_available(name: str) -> bool:
+    """Whether suite ``name``'s simulator is installed in this environment (ManiSkill has its own)."""
+    try:
+        get_suite(name)
+    except SimUnavailable:
+        return False
+    return True
 
 
 def suite_of(spec: SuiteSpec | str) -> SuiteSpec:

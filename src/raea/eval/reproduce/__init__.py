@@ -189,11 +189,26 @@ def report_only(cmd: ReproduceCmd) -> int:
     return 0
 
 
+def _check_robots(work: Path, r: Reproduction) -> None:
+    """Refuses to resume a work folder whose other-robot banks hold another set of robots (the registered
+    simulators installed differ between environments: ManiSkill has its own)."""
+    try:
+        before = json.loads((work / "preset.json").read_text()).get("robot_suites", [])
+    except (OSError, ValueError, AttributeError):
+        return
+    if r.robot_suites and before and list(before) != list(r.robot_suites):
+        raise UserError(
+            f"{work}: its banks of other robots hold {', '.join(before)}, but this environment's other robots "
+            f"are {', '.join(r.robot_suites)}; resume it in the environment that started it, or use a new --work"
+        )
+
+
 def reproduce(cmd: ReproduceCmd) -> int:
     """The ``raea reproduce`` stage: every stage of the experiment, rewriting the report after each batch."""
     if cmd.report_only:
         return report_only(cmd)
     r, work = cmd.resolved(), cmd.work_dir
+    _check_robots(work, r)
     work.mkdir(parents=True, exist_ok=True)
     cmd.report_dir.mkdir(parents=True, exist_ok=True)
     (work / "preset.json").write_text(json.dumps(asdict(r), indent=2))

@@ -20,7 +20,7 @@ from typing import Any
 
 from raea.errors import UserError
 from raea.eval.reproduce.presets import METHODS, Preset, check_method
-from raea.sim.base import SuiteSpec, get_suite, suite_names
+from raea.sim.base import SuiteSpec, get_suite, suite_available, suite_names
 
 DONE_MARKER = ".reproduce-done"
 """Written into a run folder once its training finished and it was labelled; a rerun skips it."""
@@ -112,7 +112,7 @@ def resolve(suite: str, preset: Preset, **overrides: Any) -> Reproduction:
         robots = tuple(
             n
             for n in suite_names()
-            if n != spec.name and get_suite(n).embodiment.name != spec.embodiment.name
+            if n != spec.name and suite_available(n) and get_suite(n).embodiment.name != spec.embodiment.name
         )
         if not robots:
             raise UserError(

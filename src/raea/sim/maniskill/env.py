@@ -1,0 +1,163 @@
+"""One ManiSkill3 task as a raea environment (:class:`ManiSkillEnv`): seeded resets, two cameras, the
+task's own success test, and its motion-planning expert."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from raea.sim.base import RenderedEnv, SimError
+from raea.sim.maniskill.expert import PlanExpert
+from raea.sim.maniskill.runtime import setup
+from raea.sim.maniskill.tasks import (
+    CONTROL_MODE,
+    DEFAULT_CAMERAS,
+    ENV_IDS,
+    MAX_STEPS,
+    STATE_DIM,
+    check_task,
+    resolve_cameras,
+)
+
+
+def _numpy(x: Any) -> np.ndarray:
+    """A ManiSkill value (a batched torch tensor, or an array) as the numpy array of its one env."""
+    arr = x.cpu().numpy() if hasattr(x, "cpu") else np.asarray(x)
+    return arr[0] if arr.ndim > 0 and arr.shape[0] == 1 else arr
+
+
+class ManiSkillEnv(RenderedEnv):
+    """One ManiSkill3 task of the Panda arm, acting in ``pd_ee_delta_pose``, on the CPU.
+
+    Args:
+        task: one of :data:`~raea.sim.maniskill.tasks.TASKS`.
+        cameras: names from :data:`~raea.sim.maniskill.tasks.CAMERAS` (None: both).
+        size: square image size in pixels.
+        depth: not supported yet for ManiSkill (a clear error).
+        pointcloud: not supported yet for ManiSkill (a clear error).
+        pointcloud_points: unused.
+        render: render images at all; ``False`` gives state-only observations (fast).
+    """
+
+    max_steps: int = MAX_STEPS
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        cameras: Sequence[str] | None = DEFAULT_CAMERAS,
+        size: int = 128,
+        depth: bool = False,
+        pointcloud: bool = False,
+        pointcloud_points: int = 1024,
+        render: bool = True,
+    ) -> None:
+        check_task(task)
+        if not 8 <= int(size) <= 1024:
+            raise SimError(f"image size must be in 8..1024 pixels, got {size}")
+        if depth or pointcloud:
+            raise SimError(
+                "the ManiSkill suite renders RGB images only so far: depth and point clouds are not "
+                f"supported yet (asked for depth={depth}, pointcloud={pointcloud})"
+            )
+        setup()
+        import gymnasium as gym
+        import mani_skill.envs  # noqa: F401  (registers ManiSkill's environments)
+
+        self.task = task
+        self.cameras = (
+            resolve_cameras(list(DEFAULT_CAMERAS if cameras is None else cameras)) if render else []
+        )
+        self.size = int(size)
+        camera = {"width": self.size, "height": self.size}
+        self._env = gym.make(
+            ENV_IDS[task],
+            obs_mode="state",
+            control_mode=CONTROL_MODE,
+            render_mode="rgb_array" if "render_camera" in self.cameras else None,
+            sim_backend="cpu",
+            max_episode_steps=MAX_STEPS,
+            sensor_configs=camera,
+            human_render_camera_configs=camera,
+        )
+        self._renderer = self._env if render else None
+        self._render_enabled = bool(render)
+        self._expert = PlanExpert(task)
+        self._seed = 0
+        self._steps = 0
+        self._reset_done = False
+        self._closed = False
+
+    def reset(self, seed: int) -> dict:
+        """Resets to the task's start drawn from ``seed`` (ManiSkill's own randomisation)."""
+        seed = self.check_seed(seed)
+        if seed >= 2**32:
+            raise SimError(f"ManiSkill seeds must be below 2**32, got {seed}")
+        self._check_open()
+        obs, _ = self._env.reset(seed=seed)
+        self._seed, self._steps, self._reset_done = seed, 0, True
+        self._expert.reset()
+        return self._observe(obs)
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, dict]:
+        """Applies a 7-d ``pd_ee_delta_pose`` action (clipped to [-1, 1]); success is the task's own."""
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (7,) or not np.all(np.isfinite(a)):
+            raise SimError(
+                "action must be 7 finite numbers (end-effector position and rotation deltas and the "
+                f"gripper, each in [-1, 1]), got shape {a.shape}: {np.asarray(action)!r}"
+            )
+        self._check_open()
+        if not self._reset_done:
+            raise SimError(f"{self.task}: call reset(seed) before step()")
+        if self._steps >= self.max_steps:
+            raise RuntimeError(f"{self.task}: episode is over after {self.max_steps} steps; call reset()")
+        obs, _, _, _, info = self._env.step(np.clip(a, -1.0, 1.0).astype(np.float32))
+        self._steps += 1
+        success = bool(_numpy(info["success"]))
+        out = {"step": self._steps, "truncated": self._steps >= self.max_steps}
+        return self._observe(obs), float(success), success, out
+
+    def expert_action(self, obs: dict) -> np.ndarray:
+        """ManiSkill's motion-planning solution for this episode, tracked in end-effector deltas."""
+        self._check_open()
+        return self._expert.act(self._env, self._seed)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._expert.close()
+            self._env.close()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise SimError(f"{self.task}: this env is closed")
+
+    def _observe(self, state_obs: Any) -> dict:
+        flat = _numpy(state_obs).astype(np.float32).reshape(-1)
+        if flat.size > STATE_DIM:
+            raise SimError(f"{self.task}: ManiSkill's state has {flat.size} values, more than {STATE_DIM}")
+        state = np.zeros(STATE_DIM, np.float32)
+        state[: flat.size] = flat
+        u = self._env.unwrapped
+        proprio = _numpy(u.agent.robot.get_qpos()).astype(np.float32).reshape(-1)[:9]
+        obs: dict[str, Any] = {"proprio": proprio, "state": state, "images": {}}
+        if self._renderer is None or not self._render_enabled:
+            return obs
+        images = {}
+        if "base_camera" in self.cameras:
+            # the sensor camera sees what ManiSkill's own image observations see (goal markers hidden), and
+            # only its colour is read back (ManiSkill's state mode would read depth too: twice the cost)
+            for obj in u._hidden_objects:
+                obj.hide_visual()
+            u.scene.update_render(update_sensors=True, update_human_render_cameras=False)
+            cam = u.scene.sensors["base_camera"]
+            cam.capture()
+            rgb = cam.get_obs(rgb=True, depth=False, position=False, segmentation=False)["rgb"]
+            images["base_camera"] = np.ascontiguousarray(_numpy(rgb))
+        if "render_camera" in self.cameras:
+            images["render_camera"] = np.ascontiguousarray(_numpy(u.render_rgb_array()))  # goal markers shown
+        obs["images"] = {c: images[c] for c in self.cameras}
+        return obs

@@ -1,0 +1,121 @@
+"""Tests for the ManiSkill suite (``raea.sim.maniskill``): the suite's tasks, cameras and instructions
+(everywhere), and, where ManiSkill is installed (``.venv-maniskill``), one smoke episode of the
+motion-planning expert, the observations, the input checks and a collection through the CLI."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+
+from raea.sim.base import SimError
+from raea.sim.maniskill import CAMERAS, EMBODIMENT, SUITE, TASKS, instructions
+from raea.sim.maniskill.tasks import ENV_IDS, SOLUTIONS, STATE_DIM, check_task, resolve_cameras
+
+needs_maniskill = pytest.mark.skipif(
+    importlib.util.find_spec("mani_skill") is None,
+    reason="ManiSkill runs in .venv-maniskill (make install-maniskill)",
+)
+
+
+def test_the_suite_names_its_tasks_and_sets() -> None:
+    assert SUITE.name == SUITE.source == "maniskill"
+    assert set(TASKS) == set(ENV_IDS) == set(SOLUTIONS)
+    assert SUITE.resolve_tasks("table1") == ["pick-cube", "stack-cube"]
+    assert SUITE.resolve_tasks(SUITE.eval_tasks) == list(TASKS)
+    assert EMBODIMENT.action_dim == 7 and EMBODIMENT.proprio_dim == 9
+    assert SUITE.default_cameras == CAMERAS
+
+
+def test_instructions_are_five_paraphrases_per_task() -> None:
+    for task in TASKS:
+        said = instructions(task)
+        assert len(said) == len(set(said)) == 5
+    with pytest.raises(SimError, match="Did you mean 'pick-cube'"):
+        check_task("pick-cub")
+    with pytest.raises(SimError, match="unknown ManiSkill camera 'hand'"):
+        resolve_cameras(["hand"])
+    with pytest.raises(SimError, match="twice"):
+        resolve_cameras(list(CAMERAS[:1]) * 2)
+
+
+@pytest.fixture(scope="module")
+def env64():
+    from raea.sim.maniskill import ManiSkillEnv
+
+    env = ManiSkillEnv("pick-cube", size=64)
+    yield env
+    env.close()
+
+
+@needs_maniskill
+def test_the_expert_solves_a_task_and_rendering_leaves_the_physics_alone(env64) -> None:
+    env64.set_rendering(False)
+    obs = env64.reset(3)
+    assert obs["images"] == {} and obs["proprio"].shape == (9,) and obs["state"].shape == (STATE_DIM,)
+    actions, success = [], False
+    for _ in range(env64.max_steps):
+        action = env64.expert_action(obs)
+        assert action.shape == (7,) and np.all(np.abs(action) <= 1.0)
+        actions.append(action)
+        obs, reward, success, _ = env64.step(action)
+        if success:
+            break
+    assert success and reward == 1.0 and len(actions) < 150
+    env64.set_rendering(True)
+    seen = env64.reset(3)
+    assert {c: im.shape for c, im in seen["images"].items()} == {c: (64, 64, 3) for c in CAMERAS}
+    for action in actions:
+        seen, _, done, _ = env64.step(action)
+    assert done
+    np.testing.assert_array_equal(seen["state"], obs["state"])
+
+
+@needs_maniskill
+def test_resets_are_seeded(env64) -> None:
+    a, b, c = env64.reset(5), env64.reset(5), env64.reset(6)
+    np.testing.assert_array_equal(a["state"], b["state"])
+    np.testing.assert_array_equal(a["images"]["base_camera"], b["images"]["base_camera"])
+    assert not np.array_equal(a["state"], c["state"])
+
+
+@needs_maniskill
+def test_bad_input_is_refused(env64) -> None:
+    from raea.sim.maniskill import ManiSkillEnv
+
+    env64.reset(0)
+    with pytest.raises(SimError, match="7 finite numbers"):
+        env64.step(np.zeros(4))
+    with pytest.raises(SimError, match="7 finite numbers"):
+        env64.step(np.full(7, np.nan))
+    with pytest.raises(SimError, match="below 2\\*\\*32"):
+        env64.reset(2**32)
+    with pytest.raises(SimError, match="point clouds are not supported yet"):
+        ManiSkillEnv("pick-cube", pointcloud=True)
+
+
+@needs_maniskill
+def test_collect_through_the_cli(tmp_path) -> None:
+    from raea.cli import main
+
+    out = tmp_path / "demos"
+    args = ["collect", "maniskill", "--tasks", "push-cube", "--episodes", "1", "--size", "32"]
+    assert main([*args, "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["total_episodes"] == 1 and info["robot_type"] == "panda"
+    assert main([*args, "--out", str(out), "--workers", "1", "--no-progress"]) == 0  # resumed: nothing new
+    assert json.loads((out / "meta" / "info.json").read_text())["total_episodes"] == 1
+
+
+@needs_maniskill
+def test_the_smoke_reproduction_runs_end_to_end(tmp_path) -> None:
+    from raea.cli import main
+
+    work, report = tmp_path / "work", tmp_path / "report"
+    args = ["reproduce", "maniskill", "--preset", "smoke", "--work", str(work), "--report", str(report)]
+    assert main([*args, "--workers", "1"]) == 0
+    text = (report / "report.md").read_text()
+    assert "# RAEA on ManiSkill" in text and "| raea | " in text and "| bc | " in text
+    assert (work / "bank").is_dir() and list((work / "runs").iterdir())
