@@ -331,3 +331,17 @@ def test_a_suite_whose_every_task_is_evaluated_gets_a_bank_per_task_and_one_of_e
     monkeypatch.setattr(stages, "suite_names", lambda: ["kitchen"])
     with pytest.raises(UserError, match="raea-all-robots retrieves from other robots"):
         resolve("kitchen", PRESETS["pilot"], methods=("raea-all-robots",))
+
+
+def test_a_work_folder_is_not_resumed_with_another_set_of_robots(tmp_path):
+    """The other robots are the registered simulators installed here; ManiSkill's own environment has
+    one more, so a work folder started in one environment is refused by the other, by name."""
+    from raea.eval.reproduce import _check_robots
+
+    (tmp_path / "preset.json").write_text(json.dumps({"robot_suites": ["metaworld"]}))
+    _check_robots(tmp_path, SimpleNamespace(robot_suites=("metaworld",)))
+    _check_robots(tmp_path, SimpleNamespace(robot_suites=()))  # no cross-robot method: nothing to check
+    with pytest.raises(
+        UserError, match="hold metaworld, but this environment's other robots are metaworld, maniskill"
+    ):
+        _check_robots(tmp_path, SimpleNamespace(robot_suites=("metaworld", "maniskill")))
