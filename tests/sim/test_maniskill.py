@@ -92,8 +92,28 @@ def test_bad_input_is_refused(env64) -> None:
         env64.step(np.full(7, np.nan))
     with pytest.raises(SimError, match="below 2\\*\\*32"):
         env64.reset(2**32)
-    with pytest.raises(SimError, match="point clouds are not supported yet"):
-        ManiSkillEnv("pick-cube", pointcloud=True)
+    with pytest.raises(SimError, match="need render=True"):
+        ManiSkillEnv("pick-cube", pointcloud=True, render=False)
+    with pytest.raises(SimError, match="pointcloud_points must be >= 1"):
+        ManiSkillEnv("pick-cube", pointcloud=True, pointcloud_points=0)
+
+
+@needs_maniskill
+def test_the_point_cloud_sees_the_cube_where_it_is() -> None:
+    from raea.sim.maniskill import POINTCLOUD_BOUNDS, ManiSkillEnv
+
+    with ManiSkillEnv("pick-cube", cameras=["base_camera"], size=96, depth=True, pointcloud=True) as env:
+        obs = env.reset(5)
+        again = env.reset(5)
+        cube = env.unwrapped.unwrapped.cube.pose.p.numpy()[0]
+    pc = obs["pointcloud"]
+    assert pc.shape == (1024, 3) and pc.dtype == np.float32
+    low, high = (np.asarray(b) for b in POINTCLOUD_BOUNDS)
+    assert np.all(pc >= low) and np.all(pc <= high)
+    assert (np.linalg.norm(pc - cube, axis=1) < 0.03).sum() >= 3  # the 4-cm cube is in the cloud
+    np.testing.assert_array_equal(pc, again["pointcloud"])
+    depth = obs["depth"]["base_camera"]
+    assert depth.shape == (96, 96) and 0.1 < depth.min() < 1.0
 
 
 @needs_maniskill

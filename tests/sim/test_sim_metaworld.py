@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from raea.sim.base import SimError
+from raea.sim.base import SimError, crop_and_sample
 from raea.sim.metaworld import SUITE
 from raea.sim.metaworld.env import (
     ALL_TASKS,
@@ -16,7 +16,7 @@ from raea.sim.metaworld.env import (
     WORKSPACE_LOW,
     MetaWorldEnv,
 )
-from raea.sim.mujoco_render import backproject, crop_and_sample
+from raea.sim.mujoco_render import backproject
 
 SUITES = SUITE.task_sets
 resolve_tasks, resolve_cameras = SUITE.resolve_tasks, SUITE.resolve_cameras

@@ -288,6 +288,18 @@ class SuiteSpec:
         return self.eval_seed_base + seed_index * SEED_STRIDE + rollout_index
 
 
+def crop_and_sample(
+    points: np.ndarray, low: np.ndarray, high: np.ndarray, n: int, rng: np.random.Generator
+) -> np.ndarray:
+    """Keeps points inside the box ``[low, high]`` and draws exactly ``n`` of them (with replacement if few)."""
+    inside = np.all((points >= low) & (points <= high), axis=1)
+    kept = points[inside]
+    if len(kept) == 0:
+        return np.zeros((n, 3), np.float32)
+    idx = rng.choice(len(kept), size=n, replace=len(kept) < n)
+    return np.ascontiguousarray(kept[np.sort(idx)], dtype=np.float32)
+
+
 SEED_STRIDE = 100_000
 """Environment seeds per evaluation seed index (so seed indices never share a rollout)."""
 

@@ -91,15 +91,3 @@ def backproject(depth: np.ndarray, focal: float, cam_pos: np.ndarray, cam_mat: n
     d = depth.astype(np.float32)
     cam = np.stack([uu * d, -vv * d, -d], axis=-1).reshape(-1, 3)  # (H*W, 3) camera frame
     return (cam @ cam_mat.T.astype(np.float32) + cam_pos.astype(np.float32)).astype(np.float32)
-
-
-def crop_and_sample(
-    points: np.ndarray, low: np.ndarray, high: np.ndarray, n: int, rng: np.random.Generator
-) -> np.ndarray:
-    """Keeps points inside the box ``[low, high]`` and draws exactly ``n`` of them (with replacement if few)."""
-    inside = np.all((points >= low) & (points <= high), axis=1)
-    kept = points[inside]
-    if len(kept) == 0:
-        return np.zeros((n, 3), np.float32)
-    idx = rng.choice(len(kept), size=n, replace=len(kept) < n)
-    return np.ascontiguousarray(kept[np.sort(idx)], dtype=np.float32)

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from raea.sim.base import RenderedEnv, SimError
+from raea.sim.base import RenderedEnv, SimError, crop_and_sample
 from raea.sim.kitchen.expert import make_expert
 from raea.sim.kitchen.scene import Layout, draw_layout, free_camera
 from raea.sim.kitchen.tasks import (
@@ -24,7 +24,7 @@ from raea.sim.kitchen.tasks import (
     gym_kitchen,
     resolve_cameras,
 )
-from raea.sim.mujoco_render import backproject, crop_and_sample, fast_renderer, mujoco
+from raea.sim.mujoco_render import backproject, fast_renderer, mujoco
 
 
 class _Sim:

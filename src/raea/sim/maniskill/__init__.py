@@ -28,6 +28,7 @@ from raea.sim.maniskill.tasks import (
     EVAL_SEED_BASE,
     FPS,
     MAX_STEPS,
+    POINTCLOUD_BOUNDS,
     STATE_DIM,
     TASK_SETS,
     TASKS,
@@ -74,9 +75,10 @@ SUITE = SuiteSpec(
     make_expert=_make_expert,
     instructions=instructions,
     seed_bases=SeedBases(demos=0, bank=1, validation=2),
+    pointcloud_bounds=POINTCLOUD_BOUNDS,
     environment_state_dim=STATE_DIM,
     fingerprint=_fingerprint,
 )
 """ManiSkill3: five rigid-body tasks of a Panda in end-effector deltas, two cameras at 128², 250 steps."""
 
-__all__ = ["CAMERAS", "EMBODIMENT", "SUITE", "TASKS", "ManiSkillEnv", "instructions"]
+__all__ = ["CAMERAS", "EMBODIMENT", "POINTCLOUD_BOUNDS", "SUITE", "TASKS", "ManiSkillEnv", "instructions"]

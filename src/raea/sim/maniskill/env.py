@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from raea.sim.base import RenderedEnv, SimError
+from raea.sim.base import RenderedEnv, SimError, crop_and_sample
 from raea.sim.maniskill.expert import PlanExpert
 from raea.sim.maniskill.runtime import setup
 from raea.sim.maniskill.tasks import (
@@ -16,6 +16,7 @@ from raea.sim.maniskill.tasks import (
     DEFAULT_CAMERAS,
     ENV_IDS,
     MAX_STEPS,
+    POINTCLOUD_BOUNDS,
     STATE_DIM,
     check_task,
     resolve_cameras,
@@ -35,9 +36,11 @@ class ManiSkillEnv(RenderedEnv):
         task: one of :data:`~raea.sim.maniskill.tasks.TASKS`.
         cameras: names from :data:`~raea.sim.maniskill.tasks.CAMERAS` (None: both).
         size: square image size in pixels.
-        depth: not supported yet for ManiSkill (a clear error).
-        pointcloud: not supported yet for ManiSkill (a clear error).
-        pointcloud_points: unused.
+        depth: also return the ``base_camera``'s depth map (metres along its optical axis).
+        pointcloud: also return a world-frame point cloud from the ``base_camera``'s depth, cropped to
+            :data:`~raea.sim.maniskill.tasks.POINTCLOUD_BOUNDS` and subsampled to ``pointcloud_points``
+            (deterministic per step).
+        pointcloud_points: number of points per cloud.
         render: render images at all; ``False`` gives state-only observations (fast).
     """
 
@@ -57,11 +60,10 @@ class ManiSkillEnv(RenderedEnv):
         check_task(task)
         if not 8 <= int(size) <= 1024:
             raise SimError(f"image size must be in 8..1024 pixels, got {size}")
-        if depth or pointcloud:
-            raise SimError(
-                "the ManiSkill suite renders RGB images only so far: depth and point clouds are not "
-                f"supported yet (asked for depth={depth}, pointcloud={pointcloud})"
-            )
+        if pointcloud_points < 1:
+            raise SimError(f"pointcloud_points must be >= 1, got {pointcloud_points}")
+        if not render and (depth or pointcloud):
+            raise SimError(f"depth={depth} / pointcloud={pointcloud} need render=True")
         setup()
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401  (registers ManiSkill's environments)
@@ -70,7 +72,8 @@ class ManiSkillEnv(RenderedEnv):
         self.cameras = (
             resolve_cameras(list(DEFAULT_CAMERAS if cameras is None else cameras)) if render else []
         )
-        self.size = int(size)
+        self.size, self.depth, self.pointcloud = int(size), bool(depth), bool(pointcloud)
+        self.pointcloud_points = int(pointcloud_points)
         camera = {"width": self.size, "height": self.size}
         self._env = gym.make(
             ENV_IDS[task],
@@ -147,17 +150,33 @@ class ManiSkillEnv(RenderedEnv):
         if self._renderer is None or not self._render_enabled:
             return obs
         images = {}
-        if "base_camera" in self.cameras:
+        geometry = self.depth or self.pointcloud
+        if "base_camera" in self.cameras or geometry:
             # the sensor camera sees what ManiSkill's own image observations see (goal markers hidden), and
-            # only its colour is read back (ManiSkill's state mode would read depth too: twice the cost)
+            # only what is asked for is read back (ManiSkill's state mode reads depth too: twice the cost)
             for obj in u._hidden_objects:
                 obj.hide_visual()
             u.scene.update_render(update_sensors=True, update_human_render_cameras=False)
             cam = u.scene.sensors["base_camera"]
             cam.capture()
-            rgb = cam.get_obs(rgb=True, depth=False, position=False, segmentation=False)["rgb"]
-            images["base_camera"] = np.ascontiguousarray(_numpy(rgb))
+            seen = cam.get_obs(rgb=True, depth=False, position=geometry, segmentation=False)
+            images["base_camera"] = np.ascontiguousarray(_numpy(seen["rgb"]))
+            if geometry:
+                self._geometry(obs, _numpy(seen["position"]), _numpy(cam.get_params()["cam2world_gl"]))
         if "render_camera" in self.cameras:
             images["render_camera"] = np.ascontiguousarray(_numpy(u.render_rgb_array()))  # goal markers shown
         obs["images"] = {c: images[c] for c in self.cameras}
         return obs
+
+    def _geometry(self, obs: dict, position: np.ndarray, cam2world: np.ndarray) -> None:
+        """Depth and the point cloud from the camera-frame positions (OpenGL axes, millimetres)."""
+        xyz = position.astype(np.float32) / 1000.0
+        if self.depth:
+            obs["depth"] = {"base_camera": np.ascontiguousarray(-xyz[..., 2])}
+        if self.pointcloud:
+            pts = xyz.reshape(-1, 3)
+            pts = pts[pts[:, 2] < 0]  # pixels that saw nothing have no depth
+            world = pts @ cam2world[:3, :3].T.astype(np.float32) + cam2world[:3, 3].astype(np.float32)
+            rng = np.random.default_rng([self._seed, self._steps])
+            low, high = (np.asarray(b, dtype=np.float32) for b in POINTCLOUD_BOUNDS)
+            obs["pointcloud"] = crop_and_sample(world, low, high, self.pointcloud_points, rng)

@@ -62,6 +62,13 @@ STATE_DIM: int = 64
 """ManiSkill's flat ``state`` observation (42 values for PickCube, more for two-object tasks), zero-padded
 to this size so that every task stores the same ``observation.environment_state``."""
 
+POINTCLOUD_BOUNDS: tuple[tuple[float, float, float], tuple[float, float, float]] = (
+    (-0.8, -0.6, 0.005),
+    (0.6, 0.6, 1.0),
+)
+"""The workspace box of the point clouds, in ManiSkill's world frame (metres; the table top at z = 0, the
+robot's base at x = -0.615): the arm and the objects, without the table's surface and the floor."""
+
 EVAL_SEED_BASE: int = 1_000_000_000
 """Evaluation seeds are at or above it; demonstration seeds below (ManiSkill seeds are below 2**32)."""
 

@@ -17,11 +17,11 @@ import numpy as np
 
 from raea.errors import suggest
 from raea.schema import EmbodimentSpec
-from raea.sim.base import RenderedEnv, SimError
+from raea.sim.base import RenderedEnv, SimError, crop_and_sample
 
 # mujoco_render picks the GL backend before MuJoCo, which metaworld imports, is loaded
 # isort: off
-from raea.sim.mujoco_render import backproject, crop_and_sample, fast_renderer, focal_length, mujoco
+from raea.sim.mujoco_render import backproject, fast_renderer, focal_length, mujoco
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 from metaworld.policies import ENV_POLICY_MAP
 
