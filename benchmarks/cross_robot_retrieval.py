@@ -6,10 +6,12 @@ queries that bank with ``T``'s own bank fragments, taken from another task's ban
 (the same robot, the same kind of demos as the policy's, none of them in the bank queried), under each
 query rule, and counts how many of the top-k retrieved fragments are another robot's.
 
-Query rules (``raea train --query``): ``paper`` (instruction + observation at an episode's first frame,
-then the observation: the keyframe of every fragment but the first is queried by observation alone),
-``text`` (the instruction) and ``image`` (the observation). No network is trained; the vectors are the
-bank's own, so the result is exact and takes seconds.
+Query rules (``raea train --query``): ``both``, the paper's (instruction + observation at an episode's
+first frame, then the observation: the keyframe of every fragment but the first is queried by
+observation alone),
+``text`` (the instruction) and ``image`` (the observation); and ``both-train``, the paper's rule as
+training queries the bank (the retriever's query dropout, 0.7 of each feature's elements zeroed, with a
+fixed generator). No network is trained; the vectors are the bank's own, so the result takes seconds.
 
     python benchmarks/cross_robot_retrieval.py --work out/reproduce-kitchen-pilot \
         --out benchmarks/results/cross_robot_retrieval_kitchen.json
@@ -27,7 +29,7 @@ from raea.bank import MemoryBank, Retriever, RetrieverConfig
 from raea.encoders import encoders_for
 from raea.policy.batch import query_inputs
 
-RULES = ("paper", "text", "image")
+RULES = ("both", "text", "image", "both-train")
 
 
 def held_fragments(banks: dict[str, Path], task: str) -> dict[str, np.ndarray]:
@@ -50,7 +52,9 @@ def cross_share(bank_dir: Path, queries: dict[str, np.ndarray], rule: str, k: in
     queries whose first retrieved fragment is another robot's."""
     bank = MemoryBank.open(bank_dir)
     retriever = Retriever(bank, encoders_for(bank.manifest["encoder"]), RetrieverConfig(k=k))
-    _, ids = retriever.retrieve(query_inputs(rule, queries["instr"], queries["obs"], queries["first"]))
+    train = rule.endswith("-train")
+    inputs = query_inputs(rule.removesuffix("-train"), queries["instr"], queries["obs"], queries["first"])
+    _, ids = retriever.retrieve(inputs, training=train, rng=np.random.default_rng(0))
     robots = bank.payload(ids)["embodiment"]
     valid = ids >= 0
     other = (robots != queries["robot"][:, None]) & valid
