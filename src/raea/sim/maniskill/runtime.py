@@ -12,6 +12,7 @@ its own working Vulkan (``VK_ICD_FILENAMES`` already set, or a GPU) is left as i
 from __future__ import annotations
 
 import ctypes
+import hashlib
 import importlib.util
 import json
 import os
@@ -53,7 +54,9 @@ def setup() -> None:
         lib = lvp / "lib"
         for name in ("libdrm.so.2", "libdrm_amdgpu.so.1"):  # lavapipe 25 needs libdrm >= 2.4.121
             ctypes.CDLL(str(lib / name), mode=ctypes.RTLD_GLOBAL)
-        icd = Path(os.environ["XDG_RUNTIME_DIR"]) / "raea-lvp-icd.json"
+        # one file per driver: two checkouts on one machine never point at each other's
+        tag = hashlib.sha256(str(lib.resolve()).encode()).hexdigest()[:12]
+        icd = Path(os.environ["XDG_RUNTIME_DIR"]) / f"raea-lvp-icd-{tag}.json"
         body = {
             "file_format_version": "1.0.0",
             "ICD": {"library_path": str(lib / "libvulkan_lvp.so"), "api_version": "1.4.305"},

@@ -2,9 +2,9 @@
 
 Five rigid-body tasks of ManiSkill3's Panda whose motion-planning solutions ship with ManiSkill and run
 offline on the CPU: PickCube, StackCube (the paper's Table 1 tasks), PushCube, PullCube and
-LiftPegUpright. PegInsertionSide and PlugCharger have solutions too, but their planner failed on most
-seeds here (4 of 6 PegInsertionSide seeds); PickSingleYCB needs a model download and ManiSkill2's
-soft-body tasks (Fill, Hang, Excavate) a GPU renderer: none of them can run on this kind of machine.
+LiftPegUpright. PegInsertionSide has a solution too, but its planner failed on 4 of 6 seeds here
+(PlugCharger's has not been tried); PickSingleYCB needs a model download and ManiSkill2's soft-body tasks
+(Fill, Hang, Excavate) a GPU renderer and CUDA: neither can run on this kind of machine.
 """
 
 from __future__ import annotations
