@@ -89,6 +89,10 @@ class RenderedEnv(abc.ABC):
     """
 
     task: str
+    size: int
+    depth: bool
+    pointcloud: bool
+    pointcloud_points: int
     _env: Any
     _renderer: Any
     _render_enabled: bool
@@ -108,6 +112,29 @@ class RenderedEnv(abc.ABC):
     def unwrapped(self) -> Any:
         """The simulator's own environment object (for inspection)."""
         return self._env
+
+    def _set_options(
+        self,
+        task: str,
+        *,
+        size: int,
+        depth: bool,
+        pointcloud: bool,
+        pointcloud_points: int,
+        render: bool,
+        max_size: int = 2048,
+    ) -> None:
+        """Checks the constructor's shared options and sets ``task``, ``size``, ``depth``,
+        ``pointcloud`` and ``pointcloud_points``; :class:`SimError` names the bad value."""
+        if not 8 <= int(size) <= max_size:
+            raise SimError(f"image size must be in 8..{max_size} pixels, got {size}")
+        if pointcloud_points < 1:
+            raise SimError(f"pointcloud_points must be >= 1, got {pointcloud_points}")
+        if not render and (depth or pointcloud):
+            raise SimError(f"depth={depth} / pointcloud={pointcloud} need render=True")
+        self.task = task
+        self.size, self.depth, self.pointcloud = int(size), bool(depth), bool(pointcloud)
+        self.pointcloud_points = int(pointcloud_points)
 
     @staticmethod
     def check_seed(seed: object) -> int:

@@ -121,16 +121,15 @@ class KitchenEnv(RenderedEnv):
         render: bool = True,
     ) -> None:
         check_task(task)
-        if not 8 <= int(size) <= 2048:
-            raise SimError(f"image size must be in 8..2048 pixels, got {size}")
-        if pointcloud_points < 1:
-            raise SimError(f"pointcloud_points must be >= 1, got {pointcloud_points}")
-        if not render and (depth or pointcloud):
-            raise SimError(f"depth={depth} / pointcloud={pointcloud} need render=True")
-        self.task = task
+        self._set_options(
+            task,
+            size=size,
+            depth=depth,
+            pointcloud=pointcloud,
+            pointcloud_points=pointcloud_points,
+            render=render,
+        )
         self.cameras = resolve_cameras(DEFAULT_CAMERAS if cameras is None else cameras) if render else []
-        self.size, self.depth, self.pointcloud = int(size), bool(depth), bool(pointcloud)
-        self.pointcloud_points = int(pointcloud_points)
         self._completion = COMPLETION[task]
         self._sim: _Sim | None = _take_sim()
         self._env, self._model, self._data = self._sim.gym, self._sim.model, self._sim.data

@@ -58,22 +58,22 @@ class ManiSkillEnv(RenderedEnv):
         render: bool = True,
     ) -> None:
         check_task(task)
-        if not 8 <= int(size) <= 1024:
-            raise SimError(f"image size must be in 8..1024 pixels, got {size}")
-        if pointcloud_points < 1:
-            raise SimError(f"pointcloud_points must be >= 1, got {pointcloud_points}")
-        if not render and (depth or pointcloud):
-            raise SimError(f"depth={depth} / pointcloud={pointcloud} need render=True")
+        self._set_options(
+            task,
+            size=size,
+            depth=depth,
+            pointcloud=pointcloud,
+            pointcloud_points=pointcloud_points,
+            render=render,
+            max_size=1024,
+        )
         setup()
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401  (registers ManiSkill's environments)
 
-        self.task = task
         self.cameras = (
             resolve_cameras(list(DEFAULT_CAMERAS if cameras is None else cameras)) if render else []
         )
-        self.size, self.depth, self.pointcloud = int(size), bool(depth), bool(pointcloud)
-        self.pointcloud_points = int(pointcloud_points)
         camera = {"width": self.size, "height": self.size}
         self._env = gym.make(
             ENV_IDS[task],

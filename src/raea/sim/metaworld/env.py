@@ -143,16 +143,15 @@ class MetaWorldEnv(RenderedEnv):
         render: bool = True,
     ) -> None:
         check_task(task)
-        if not 8 <= size <= 2048:
-            raise SimError(f"image size must be in 8..2048 pixels, got {size}")
-        if pointcloud_points < 1:
-            raise SimError(f"pointcloud_points must be >= 1, got {pointcloud_points}")
-        if not render and (depth or pointcloud):
-            raise SimError(f"depth={depth} / pointcloud={pointcloud} need render=True")
-        self.task = task
+        self._set_options(
+            task,
+            size=size,
+            depth=depth,
+            pointcloud=pointcloud,
+            pointcloud_points=pointcloud_points,
+            render=render,
+        )
         self.cameras = _check_cameras(cameras) if render else []
-        self.size, self.depth, self.pointcloud = size, depth, pointcloud
-        self.pointcloud_points = pointcloud_points
         self._env = self._make_env(task)
         self._expert = MetaWorldExpert(task)
         self._seed = 0
