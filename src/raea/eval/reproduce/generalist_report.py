@@ -186,7 +186,7 @@ def write_report(
 
     ``rewritten``: the cells were recorded earlier (``--report-only``), perhaps on another machine: the
     header gives when they were measured rather than naming this machine."""
-    from raea.eval.reproduce.generalist import METHODS
+    from raea.eval.reproduce.generalist_presets import METHODS
 
     out.mkdir(parents=True, exist_ok=True)
     p, demos = g.preset, list(g.preset.demos)

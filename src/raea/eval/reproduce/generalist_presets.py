@@ -1,0 +1,153 @@
+"""The generalist comparison's methods and presets (``raea reproduce metaworld-generalist``)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from raea.errors import UserError, suggest
+
+METHODS: dict[str, str] = {
+    "gen": "the generalist, the N demos in its memory, zero gradient steps (retrieval: the task filter)",
+    "gen-instr": "the same, retrieval restricted to the task inferred from the instruction",
+    "gen-anchor": "gen with REGENT's output anchoring",
+    "gen-ft": "the generalist fine-tuned on the N demos",
+    "gen-interp": (
+        "the generalist trained with REGENT's interpolation (its output mixed with the nearest retrieved "
+        "fragment's actions, the loss on the mix), the N demos in its memory, zero gradient steps"
+    ),
+    "mtbc": "multi-task BC (the generalist's network, retrieval off), zero-shot: it never saw the demos",
+    "mtbc-ft": "multi-task BC fine-tuned on the N demos",
+    "bc": "per-task BC trained on the N demos (the retrieval-off network of raea reproduce)",
+    "raea": "per-task RAEA on the N demos, retrieving from the training tasks' bank (the paper's rule)",
+    "play": "retrieve-and-play: the nearest fragment of the task's N demos, its actions played",
+}
+"""Method label -> what it is (the report's legend)."""
+
+
+KIND: dict[str, str] = {
+    "gen": "gen",
+    "gen-instr": "gen",
+    "gen-anchor": "gen",
+    "gen-ft": "gen",
+    "gen-interp": "gen-interp",
+    "mtbc": "mtbc",
+    "mtbc-ft": "mtbc",
+}
+"""Method -> the generalist network it runs (trained once per seed under ``WORK/KIND/seedS``)."""
+
+INTERP = 1.5
+"""``gen-interp``'s lambda (BENCHMARKS.md: chosen on the training bank so that a training sample's nearest
+fragment of another demo gets about half the weight)."""
+
+
+@dataclass(frozen=True)
+class GeneralistPreset:
+    """The size of one generalist comparison.
+
+    Attributes:
+        train_tasks, heldout_tasks: task sets of the suite (training tasks; held-out, evaluated tasks).
+        train_episodes: demos per training task; val_episodes: validation demos per training task.
+        demos: the N of each held-out task placed in memory, one comparison each.
+        train_seeds: training seeds of every trained method.
+        rollouts: rollouts per (method, task, N, seed) cell, from the same starts for every method.
+        methods: the methods compared (keys of :data:`METHODS`).
+        gen: ``raea train`` options of the generalist and of multi-task BC (which adds ``k=0``).
+        gen_steps: the generalist's training steps; ft_steps, ft_lr: the brief fine-tune's.
+        task_steps: per-task BC / RAEA training steps.
+        fragment_length, stride: the bank's fragments (8 steps every 4: half the retrieved tokens of the
+            default 16, which a many-task training run pays for at every step).
+        anchor: the anchoring lambda of ``gen-anchor``.
+        interp: the interpolation lambda ``gen-interp`` is trained with.
+        return_steps: steps of the episode return (REGENT's 100-step Meta-World episodes).
+        max_steps: rollout step limit (``None`` = the suite's).
+        videos: rollout videos per cell.
+    """
+
+    train_tasks: str
+    heldout_tasks: str
+    train_episodes: int
+    val_episodes: int
+    demos: tuple[int, ...]
+    train_seeds: tuple[int, ...]
+    rollouts: int
+    methods: tuple[str, ...]
+    gen: Mapping[str, Any] = field(default_factory=dict)
+    gen_steps: int = 20_000
+    ft_steps: int = 300
+    ft_lr: float = 3e-4
+    task_steps: int = 1000
+    fragment_length: int = 8
+    stride: int = 4
+    anchor: float = 10.0
+    interp: float = INTERP
+    return_steps: int = 100
+    max_steps: int | None = None
+    videos: int = 1
+
+
+GENERALIST = {
+    "tokens": "pooled",
+    "retrieval_scope": "task",
+    "instruction_dropout": 0.5,
+    "d_model": 128,
+    "layers": 2,
+    "batch_size": 64,
+    "checkpoint_every": 2000,
+}
+"""The generalist's ``raea train`` options (chosen on training-task validation, BENCHMARKS.md)."""
+
+PRESETS: dict[str, GeneralistPreset] = {
+    # one seed, N in {1, 5}, 10 rollouts: a first answer in about two hours on 2 cores
+    "quick": GeneralistPreset(
+        train_tasks="regent45",
+        heldout_tasks="regent5",
+        train_episodes=10,
+        val_episodes=1,
+        demos=(1, 5),
+        train_seeds=(0,),
+        rollouts=10,
+        methods=("gen", "gen-instr", "gen-ft", "mtbc", "bc", "play"),
+        gen=GENERALIST,
+        gen_steps=6000,
+        ft_steps=200,
+    ),
+    # the issue's protocol: N in {1, 3, 5, 10}, 3 seeds, 30 rollouts per task and seed
+    "paper": GeneralistPreset(
+        train_tasks="regent45",
+        heldout_tasks="regent5",
+        train_episodes=20,
+        val_episodes=2,
+        demos=(1, 3, 5, 10),
+        train_seeds=(0, 1, 2),
+        rollouts=30,
+        methods=tuple(METHODS),
+        gen=GENERALIST,
+    ),
+    # the test suite's end-to-end run on the toy suite
+    "smoke": GeneralistPreset(
+        train_tasks="smoke-bank",
+        heldout_tasks="smoke",
+        train_episodes=2,
+        val_episodes=1,
+        demos=(1, 2),
+        train_seeds=(0,),
+        rollouts=2,
+        methods=tuple(METHODS),
+        gen={**GENERALIST, "d_model": 32, "layers": 1, "batch_size": 8, "checkpoint_every": 10},
+        gen_steps=4,
+        ft_steps=2,
+        task_steps=2,
+        return_steps=5,
+        videos=0,
+    ),
+}
+
+
+def check_preset(name: str) -> GeneralistPreset:
+    if name not in PRESETS:
+        raise UserError(
+            f"unknown generalist preset {name!r}.{suggest(name, PRESETS)} Known: {', '.join(PRESETS)}"
+        )
+    return PRESETS[name]
