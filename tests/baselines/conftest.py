@@ -28,3 +28,26 @@ def tiny_demos(tmp_path_factory) -> Path:
 @pytest.fixture
 def cache(tmp_path) -> Path:
     return tmp_path / "features"
+
+
+@pytest.fixture(scope="session")
+def tiny_cloud_demos(tmp_path_factory) -> Path:
+    """One scripted-expert episode of drawer-open-v3 with its point clouds (one camera at 64², 256 points)."""
+    from raea.sim.collect import CollectCmd, collect
+
+    out = tmp_path_factory.mktemp("demos") / "drawer-clouds"
+    collect(
+        CollectCmd(
+            "metaworld",
+            tasks="drawer-open-v3",
+            out=out,
+            episodes=1,
+            cameras="corner",
+            size=64,
+            depth=True,
+            pointcloud=True,
+            pointcloud_points=256,
+            workers=1,
+        )
+    )
+    return out

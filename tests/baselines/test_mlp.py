@@ -1,5 +1,7 @@
 """The pretrained-feature MLP: learns a known map, trains on collected demos, save/load, CLI, roll-out."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -32,6 +34,52 @@ def test_fit_learns_a_known_map():
     baseline = np.mean((a - a.mean(0)) ** 2)
     assert np.mean((pred - a) ** 2) < 0.05 * baseline  # far better than predicting the mean
     assert loss < 0.1
+
+
+def test_fit_reads_the_point_cloud_features():
+    """A target only the point-cloud vectors carry is learnt with them; features and config must agree."""
+    feats, _ = _synthetic()
+    rng = np.random.default_rng(1)
+    clouds = rng.normal(size=(len(feats.actions), 6)).astype(np.float32)
+    a = np.tanh(clouds @ rng.normal(size=(6, 4)).astype(np.float32) * 0.3)
+    feats = replace(feats, actions=a, pointcloud=clouds, pointcloud_points=64)
+    cfg = MLPConfig(steps=600, batch_size=128, observation="image+pointcloud")
+    net, stats, _ = fit_mlp(feats, cfg, progress=False)
+    x = np.concatenate([feats.features, clouds, feats.proprio], 1)
+    with torch.no_grad():
+        pred = net(torch.from_numpy((x - stats["x_mean"]) / stats["x_std"])).numpy()
+    pred = pred * stats["a_std"] + stats["a_mean"]
+    assert np.mean((pred - a) ** 2) < 0.1 * np.mean((a - a.mean(0)) ** 2)
+    with pytest.raises(UserError, match="observation is 'image', but the demo features hold point clouds"):
+        fit_mlp(feats, MLPConfig(steps=1), progress=False)
+    with pytest.raises(UserError, match="hold no point clouds"):
+        fit_mlp(replace(feats, pointcloud=None), cfg, progress=False)
+    with pytest.raises(UserError, match="Did you mean 'image\\+pointcloud'"):
+        MLPConfig(observation="image+pointclod")
+
+
+def test_point_cloud_mlp_trains_acts_and_rolls_out(tiny_cloud_demos, tiny_demos, tmp_path, cache, capsys):
+    out = tmp_path / "mlp-pc"
+    argv = ["baseline", "mlp", "--demos", str(tiny_cloud_demos), "--out", str(out), "--steps", "50"]
+    argv += ["--observation", "image+pointcloud", "--cache-dir", str(cache), "--no-progress"]
+    assert main(argv) == 0
+    policy = load_policy(out)
+    assert isinstance(policy, MLPPolicy) and policy.cfg.pointcloud_points == 256
+    ep = LeRobotDataset(tiny_cloud_demos).load_episode(0)
+    obs = {"images": {"corner": ep.images["corner"][0]}, "proprio": ep.proprio[0], "task": ep.task}
+    with pytest.raises(UserError, match="has no 'pointcloud'"):
+        policy.select_action(obs)
+    a = policy.select_action({**obs, "pointcloud": ep.pointcloud[0]})
+    assert a.shape == (4,) and np.isfinite(a).all()
+    res = evaluate_policy(
+        out, ["drawer-open-v3"], out=tmp_path / "eval", rollouts=1, seeds=[0], videos=0, workers=1,
+        max_steps=5, progress=False, suite="metaworld",
+    )  # fmt: skip
+    assert res.cells[0].n == 1  # the env was built with point clouds, as the run's config asks
+    # demos without point clouds are refused by name, and nothing is written
+    argv = ["baseline", "mlp", "--demos", str(tiny_demos), "--out", str(tmp_path / "no"), "--steps", "5"]
+    assert main([*argv, "--observation", "image+pointcloud", "--cache-dir", str(cache)]) == 2
+    assert "--pointcloud" in capsys.readouterr().err and not (tmp_path / "no").exists()
 
 
 def test_config_validation():

@@ -139,6 +139,18 @@ def test_each_ablation_variant_is_compared_with_its_references(tmp_path):
     assert "raea-obs-video vs raea, raea-obs-video vs bc-obs-video pass it." in many
 
 
+def test_the_point_cloud_variants_meet_the_mlp_seeing_the_same(tmp_path):
+    """Paper Table 1: RAEA, the retrieval-off network and the MLP baseline, each with and without clouds."""
+    methods = ("raea", "bc", "mlp", "raea-obs-pointcloud", "bc-obs-pointcloud", "mlp-obs-pointcloud")
+    cells = [_cell(m, "hammer-v3", 0, n, n=30) for m, n in zip(methods, (20, 21, 12, 22, 18, 9), strict=True)]
+    obs = _report(tmp_path, cells).split("## Ablation: observation modalities")[1].split("## ")[0]
+    assert all(f"| {m} |" in obs for m in methods)
+    assert "- mlp-obs-pointcloud vs mlp (" in obs and "- mlp-obs-pointcloud vs raea (" not in obs
+    assert "- raea-obs-pointcloud vs mlp-obs-pointcloud (" in obs
+    assert "- raea-obs-pointcloud vs bc-obs-pointcloud (" in obs
+    assert f"- `mlp-obs-pointcloud`: {METHOD_NOTES['mlp-obs-pointcloud']}" in obs
+
+
 def test_ablation_table_uses_the_training_seeds_the_variants_have(tmp_path):
     # raea has seeds 0 and 1 (3/10 and 9/10); the variant only seed 0: its table must show raea's seed 0
     cells = [_cell("raea", "hammer-v3", 0, 3), _cell("raea", "hammer-v3", 1, 9)]

@@ -74,10 +74,19 @@ class MLPCommand(_Data):
     """Hidden layers."""
     no_proprio: bool = False
     """Do not feed proprioception."""
+    observation: str = "image"
+    """What the MLP sees besides the proprioception: "image" or "image+pointcloud" (the frame's point cloud
+    as the frozen depth-view vectors of RAEA's point-cloud branch; needs demos collected with --pointcloud)."""
+    pointcloud_bounds: str | None = None
+    """The workspace box the point-cloud encoder renders, "xmin,ymin,zmin,xmax,ymax,zmax" in metres (default:
+    the demos' suite's)."""
     seed: int = 0
     """Training seed."""
 
     def run(self) -> Path:
+        from raea.train.commands import parse_bounds
+
+        bounds = parse_bounds(self.pointcloud_bounds) if self.pointcloud_bounds is not None else None
         cfg = MLPConfig(
             hidden=self.hidden,
             layers=self.layers,
@@ -87,6 +96,7 @@ class MLPCommand(_Data):
             weight_decay=self.weight_decay,
             use_proprio=not self.no_proprio,
             seed=self.seed,
+            observation=self.observation,
         )
         return train_mlp(
             self.demos,
@@ -96,6 +106,7 @@ class MLPCommand(_Data):
             tasks=_split(self.tasks),
             demos_per_task=self.demos_per_task,
             cache_dir=self.cache_dir,
+            pointcloud_bounds=bounds,
             progress=self.progress,
         )
 

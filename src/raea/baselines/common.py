@@ -32,6 +32,7 @@ def run_config(
         suite=feats.source if feats.source in suite_names() else None,
         cameras=tuple(feats.cameras),
         image_size=feats.image_size,
+        pointcloud_points=feats.pointcloud_points,
         train_tasks=tuple(feats.tasks),
         num_demos=feats.num_demos,
         seed=seed,

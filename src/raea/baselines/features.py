@@ -65,6 +65,9 @@ class DemoFeatures:
         encoder_identity: identity string of the encoder that made ``features``.
         embodiment: the embodiment spec (as a dict) of the episodes.
         source: the dataset's source name (a suite's name for collected demos).
+        pointcloud: ``(N, V * dim)`` float32 point-cloud vectors (one pooled vector per depth view of
+            :class:`raea.encoders.pointcloud.PointCloudEncoder`, concatenated), or ``None`` (not asked for).
+        pointcloud_points: points per stored cloud of the dataset (``None`` with no point cloud).
     """
 
     features: np.ndarray
@@ -79,6 +82,8 @@ class DemoFeatures:
     encoder_identity: str
     embodiment: dict
     source: str = ""
+    pointcloud: np.ndarray | None = None
+    pointcloud_points: int | None = None
 
     @property
     def num_demos(self) -> int | None:
@@ -150,6 +155,26 @@ def _episode_features(
     return f, p, a, size, embodiment
 
 
+def _episode_clouds(ds: Any, i: int, path: Path, encoder: Any) -> np.ndarray:
+    """``(T, V * dim)`` point-cloud vectors of episode ``i``: from the cache file, or encoded and then cached
+    atomically."""
+    if path.is_file():
+        with np.load(path) as z:
+            return z["pointcloud"]
+    ep = ds.load_episode(i, images=False)
+    vecs = encoder.encode_episode(ep.pointcloud)
+    vecs = vecs.reshape(len(vecs), -1)
+    save_npz_atomic(path, pointcloud=vecs)
+    return vecs
+
+
+def pointcloud_encoder(image_encoder: Any, bounds: Any) -> Any:
+    """The frozen point-cloud encoder over ``image_encoder`` for the workspace box ``bounds``."""
+    from raea.encoders.pointcloud import PointCloudConfig, PointCloudEncoder
+
+    return PointCloudEncoder(image_encoder, PointCloudConfig(bounds))
+
+
 def load_demo_features(
     demos: str | Path,
     *,
@@ -158,6 +183,7 @@ def load_demo_features(
     demos_per_task: int | None = None,
     encoder: Any = None,
     cache_dir: str | Path | None = None,
+    pointcloud_bounds: Any = None,
     progress: bool = True,
 ) -> DemoFeatures:
     """Encodes (or loads from the cache) every frame of the selected demo episodes.
@@ -169,12 +195,23 @@ def load_demo_features(
         demos_per_task: use the first N episodes of each task (default: all).
         encoder: the frozen image encoder (default :func:`make_image_encoder`).
         cache_dir: per-episode feature cache (default :func:`default_feature_cache`).
+        pointcloud_bounds: also encode each frame's point cloud (the dataset's ``observation.pointcloud``)
+            in this workspace box, ``((xmin, ymin, zmin), (xmax, ymax, zmax))`` (default: no point cloud).
         progress: show a progress bar.
+
+    Raises:
+        UserError: point clouds are asked for but the dataset holds none.
     """
     from raea.datasets import open_dataset
+    from raea.datasets.format import POINTCLOUD
 
     root = Path(demos)
     ds = open_dataset(root)
+    if pointcloud_bounds is not None and POINTCLOUD not in ds.features:
+        raise UserError(
+            f"point-cloud features need demos with point clouds, but the dataset {str(root)!r} has none; "
+            "collect them with `raea collect SUITE ... --pointcloud`"
+        )
     cams = _pick(cameras, ds.cameras, "camera", root)
     metas = [ds.episode_meta(i) for i in range(len(ds))]
     chosen_tasks = sorted(_pick(tasks, sorted({str(m["task"]) for m in metas}), "task", root))
@@ -183,7 +220,8 @@ def load_demo_features(
         raise UserError(f"dataset {str(root)!r} has no episodes of tasks {chosen_tasks}")
     encoder = encoder if encoder is not None else make_image_encoder()
     cache = Path(cache_dir) if cache_dir is not None else default_feature_cache()
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("f", "p", "a", "t", "e")}
+    clouds = pointcloud_encoder(encoder, pointcloud_bounds) if pointcloud_bounds is not None else None
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("f", "p", "a", "t", "e", "c")}
     size, embodiment = 0, dict[str, Any]()  # set by each episode (all share one embodiment)
     for i in tqdm(indices, desc="demo features", unit="ep", disable=not progress, file=sys.stderr):
         path = _cache_file(cache, root, metas[i], encoder.identity, cams)
@@ -193,6 +231,13 @@ def load_demo_features(
         parts["a"].append(a)
         parts["t"].append(np.full(len(a), chosen_tasks.index(str(metas[i]["task"])), np.int64))
         parts["e"].append(np.full(len(a), i, np.int64))
+        if clouds is not None:
+            c = _episode_clouds(
+                ds, i, _cache_file(cache, root, metas[i], clouds.identity, ["pointcloud"]), clouds
+            )
+            if len(c) != len(a):
+                raise UserError(f"{root} episode {i}: {len(c)} point clouds for {len(a)} steps")
+            parts["c"].append(c)
     counts = {t: sum(1 for i in indices if str(metas[i]["task"]) == t) for t in chosen_tasks}
     return DemoFeatures(
         np.concatenate(parts["f"]),
@@ -207,4 +252,6 @@ def load_demo_features(
         encoder.identity,
         embodiment,
         ds.source,
+        np.concatenate(parts["c"]) if clouds is not None else None,
+        int(ds.features[POINTCLOUD]["shape"][0]) if clouds is not None else None,
     )

@@ -2,7 +2,9 @@
 
 Frozen EfficientNet-Lite0 pooled features of each camera, concatenated with the proprioception (and a
 task one-hot when trained on several tasks), standardised, go through an MLP that predicts the
-standardised action. It is trained by behaviour cloning (MSE) with AdamW, as R3M trains its policy head
+standardised action. With ``observation="image+pointcloud"`` the frame's point cloud joins them, as the
+frozen depth-view vectors RAEA's point-cloud branch sees (paper Table 1's baselines add a point-cloud
+feature to their image branch). It is trained by behaviour cloning (MSE) with AdamW, as R3M trains its policy head
 on frozen features. Demo features are cached once (:mod:`raea.baselines.features`).
 """
 
@@ -28,12 +30,14 @@ from raea.baselines.common import (
     load_config,
     run_config,
 )
-from raea.baselines.features import DemoFeatures, load_demo_features
-from raea.errors import UserError
+from raea.baselines.features import DemoFeatures, load_demo_features, pointcloud_encoder
+from raea.errors import UserError, suggest
 from raea.run import MODEL_NAME, RunConfig, RunError, read_safetensors
 
 STAT_KEYS = ("x_mean", "x_std", "a_mean", "a_std")
 STD_FLOOR = 1e-3
+OBSERVATIONS = ("image", "image+pointcloud")
+"""What the MLP sees besides the proprioception."""
 
 
 @dataclass(frozen=True)
@@ -49,6 +53,7 @@ class MLPConfig:
         weight_decay: AdamW weight decay.
         use_proprio: feed proprioception next to the image features.
         seed: training seed (weights init and batch sampling).
+        observation: one of :data:`OBSERVATIONS`.
         threads: torch threads while training. One is the default: for a net this small, a second thread
             only adds synchronisation (BENCHMARKS.md, "Baselines").
     """
@@ -62,8 +67,14 @@ class MLPConfig:
     use_proprio: bool = True
     seed: int = 0
     threads: int = 1
+    observation: str = "image"
 
     def __post_init__(self) -> None:
+        if self.observation not in OBSERVATIONS:
+            raise UserError(
+                f"the MLP's observation must be one of {list(OBSERVATIONS)}, got {self.observation!r}"
+                f"{suggest(self.observation, OBSERVATIONS)}"
+            )
         for name in ("hidden", "layers", "steps", "batch_size", "threads"):
             if getattr(self, name) < 1:
                 raise UserError(f"MLPConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -117,9 +128,11 @@ def _fit(
 ) -> tuple[MLPNet, dict[str, np.ndarray], float]:
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    x = _inputs(
-        feats.features, feats.proprio if config.use_proprio else None, feats.task_index, len(feats.tasks)
-    )
+    if (config.observation == "image+pointcloud") != (feats.pointcloud is not None):
+        has = "no point clouds" if feats.pointcloud is None else "point clouds"
+        raise UserError(f"the MLP's observation is {config.observation!r}, but the demo features hold {has}")
+    f = feats.features if feats.pointcloud is None else np.concatenate([feats.features, feats.pointcloud], 1)
+    x = _inputs(f, feats.proprio if config.use_proprio else None, feats.task_index, len(feats.tasks))
     stats = {
         "x_mean": x.mean(0),
         "x_std": np.maximum(x.std(0), STD_FLOOR),
@@ -161,6 +174,7 @@ def train_mlp(
     demos_per_task: int | None = None,
     encoder: Any = None,
     cache_dir: str | Path | None = None,
+    pointcloud_bounds: Any = None,
     progress: bool = True,
 ) -> Path:
     """Trains the pretrained-feature MLP baseline on a LeRobot dataset and writes a RUN dir.
@@ -172,12 +186,16 @@ def train_mlp(
         cameras, tasks, demos_per_task: which part of the dataset to use (default: all).
         encoder: frozen image encoder (default: the bundled EfficientNet-Lite0).
         cache_dir: demo feature cache folder.
+        pointcloud_bounds: the workspace box the point-cloud encoder renders with
+            ``observation="image+pointcloud"`` (default: the demos' suite's).
         progress: show progress bars.
 
     Returns:
         The RUN dir.
     """
     config = config or MLPConfig()
+    if config.observation == "image+pointcloud" and pointcloud_bounds is None:
+        pointcloud_bounds = suite_pointcloud_bounds(demos)
     feats = load_demo_features(
         demos,
         cameras=cameras,
@@ -185,6 +203,7 @@ def train_mlp(
         demos_per_task=demos_per_task,
         encoder=encoder,
         cache_dir=cache_dir,
+        pointcloud_bounds=pointcloud_bounds,
         progress=progress,
     )
     out = Path(out)
@@ -194,7 +213,14 @@ def train_mlp(
     net, stats, loss = fit_mlp(feats, config, progress)
     out.mkdir(parents=True, exist_ok=True)
     _save_weights(out / MODEL_NAME, net, stats)
-    extra = {"mlp": asdict(config), "final_loss": loss, "frames": len(feats.actions), "build_fingerprint": fp}
+    extra: dict[str, Any] = {
+        "mlp": asdict(config),
+        "final_loss": loss,
+        "frames": len(feats.actions),
+        "build_fingerprint": fp,
+    }
+    if pointcloud_bounds is not None:
+        extra["pointcloud_bounds"] = [list(map(float, b)) for b in pointcloud_bounds]
     return finish_run(out, run_config("mlp", demos, feats, config.seed, extra))
 
 
@@ -206,6 +232,10 @@ class MLPPolicy:
         self.tasks = cfg.train_tasks
         self.use_proprio = bool(cfg.require("mlp")["use_proprio"])
         self.features = FrozenImageFeatures(cfg)
+        self.clouds = None
+        if cfg.require("mlp").get("observation", "image") == "image+pointcloud":
+            bounds = cfg.require("pointcloud_bounds")
+            self.clouds = pointcloud_encoder(self.features.encoder, (tuple(bounds[0]), tuple(bounds[1])))
 
     @classmethod
     def from_pretrained(cls, run_dir: str | Path) -> MLPPolicy:
@@ -241,9 +271,34 @@ class MLPPolicy:
     def select_action(self, observation: dict) -> np.ndarray:
         """Observation dict -> raw action (float32, clipped to [-1, 1])."""
         f = self.features(observation)[None]
+        if self.clouds is not None:
+            cloud = observation.get("pointcloud")
+            if cloud is None:
+                raise UserError(
+                    "the MLP was trained with point clouds (observation image+pointcloud) but the observation "
+                    f"has no 'pointcloud'; it has {sorted(observation)}"
+                )
+            f = np.concatenate(
+                [f, self.clouds.encode_views([np.asarray(cloud, np.float32)]).reshape(1, -1)], 1
+            )
         p = np.asarray(observation["proprio"], np.float32)[None] if self.use_proprio else None
         x = _inputs(f, p, np.array([self._task_index(str(observation.get("task", "")))]), len(self.tasks))
         x = (x - self.stats["x_mean"]) / self.stats["x_std"]
         with torch.inference_mode():
             y = self.net(torch.from_numpy(x.astype(np.float32))).numpy()[0]
         return np.clip(y * self.stats["a_std"] + self.stats["a_mean"], -1.0, 1.0).astype(np.float32)
+
+
+def suite_pointcloud_bounds(demos: str | Path) -> Any:
+    """The point-cloud workspace box of the suite the dataset ``demos`` was collected in."""
+    from raea.datasets import open_dataset
+    from raea.sim.base import get_suite, suite_names
+
+    source = open_dataset(Path(demos)).source
+    bounds = get_suite(source).pointcloud_bounds if source in suite_names() else None
+    if bounds is None:
+        raise UserError(
+            f"observation image+pointcloud: the demos {str(demos)!r} come from source {source!r}, which is no "
+            "registered suite with point-cloud bounds; give --pointcloud-bounds"
+        )
+    return bounds

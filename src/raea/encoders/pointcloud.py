@@ -150,6 +150,15 @@ class PointCloudEncoder:
         flat = self.image.encode(views.reshape(b * v, *views.shape[2:]))  # (B*V, 1280), unit rows
         return flat.reshape(b, v, -1)
 
+    def encode_episode(self, clouds: Sequence[np.ndarray], chunk: int = 32) -> np.ndarray:
+        """:meth:`encode_views` of an episode's clouds, ``chunk`` at a time (bounded memory): ``(T, V, 1280)``
+        float32."""
+        items = list(clouds)
+        parts = [self.encode_views(items[lo : lo + chunk]) for lo in range(0, len(items), chunk)]
+        if not parts:
+            raise EncoderError("point-cloud encoder got an empty episode")
+        return np.concatenate(parts).astype(np.float32)
+
     def encode(self, clouds: Sequence[np.ndarray]) -> np.ndarray:
         """Encodes a list of ``(N, 3)`` clouds (N may differ) into ``(B, 1280)`` unit rows."""
         return l2_normalize(self.encode_views(clouds).mean(axis=1))

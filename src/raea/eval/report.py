@@ -116,12 +116,17 @@ _ABLATION_TITLES = {
 
 
 def _references(method: str) -> list[str]:
-    """What an ablation variant is compared with: ``bc`` for the retrieval-off variants, else ``raea``;
-    an observation variant with retrieval also with the same observation without it (``raea-obs-X`` with
-    ``bc-obs-X``: does retrieval help once the policy sees more?)."""
-    if method.startswith("bc-"):
-        return ["bc"]
-    return ["raea", "bc-" + method.removeprefix("raea-")] if method.startswith("raea-obs-") else ["raea"]
+    """What an ablation variant is compared with: ``bc`` / ``mlp`` for the retrieval-off / MLP variants, else
+    ``raea``; an observation variant with retrieval also with the same observation without it and with the
+    MLP baseline seeing it (``raea-obs-X`` with ``bc-obs-X`` and ``mlp-obs-X``: does retrieval help once the
+    policy sees more? paper Table 1)."""
+    for base in ("bc", "mlp"):
+        if method.startswith(base + "-"):
+            return [base]
+    if method.startswith("raea-obs-"):
+        seen = method.removeprefix("raea-")
+        return ["raea", "bc-" + seen, "mlp-" + seen]
+    return ["raea"]
 
 
 def _verdict(

@@ -455,11 +455,8 @@ def with_observation_modality(
         if not path.is_file():
             ep = dataset.load_episode(i, images=False)
             assert ep.pointcloud is not None
-            vecs = np.concatenate(
-                [encoder.encode_views(list(ep.pointcloud[lo : lo + 32])) for lo in range(0, ep.length, 32)]
-            )
             tmp = folder / f".ep-{i:05d}.tmp.npy"
-            np.save(tmp, vecs.astype(np.float32))
+            np.save(tmp, encoder.encode_episode(ep.pointcloud))
             os.replace(tmp, path)
         vecs = np.load(path)
         if len(vecs) != f.length:

@@ -55,6 +55,12 @@ METHODS: dict[str, Method] = {
         note="bank: the evaluated robot's other tasks and every task of the other simulators' robots",
     ),
     "mlp": Method("mlp"),
+    # paper Table 1: the pretrained-feature baseline with the point cloud beside its image features
+    "mlp-obs-pointcloud": Method(
+        "mlp",
+        train={"observation": "image+pointcloud"},
+        note="the MLP baseline, observation: image + point cloud (the same depth-view vectors)",
+    ),
     "vinn": Method("vinn"),
     # paper Table 3: what the retrieved policies carry
     "raea-no-proprio": Method(
@@ -120,8 +126,10 @@ ABLATIONS = {
     "observation": (
         "raea",
         "bc",
+        "mlp",
         "raea-obs-pointcloud",
         "bc-obs-pointcloud",
+        "mlp-obs-pointcloud",
         "raea-obs-video",
         "bc-obs-video",
     ),

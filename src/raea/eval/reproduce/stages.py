@@ -254,7 +254,7 @@ def train_job(r: Reproduction, work: Path, job: Job, threads: int | None) -> Non
         from raea.baselines.commands import MLPCommand
 
         steps: dict[str, Any] = {"steps": r.steps} if r.steps else {}
-        MLPCommand(demos=demos, out=job.run, seed=job.seed, **steps).run()
+        MLPCommand(demos=demos, out=job.run, seed=job.seed, **steps, **method.train).run()
     else:
         from raea.baselines.commands import VINNCommand
 
