@@ -114,7 +114,7 @@ def _client(argv: list[str], prog: str) -> int:
 
 def _reproduce(argv: list[str], prog: str) -> int:
     if argv and argv[0].endswith(GENERALIST_SUFFIX):  # raea reproduce metaworld-generalist ...
-        from raea.eval.reproduce.generalist import GeneralistCmd, reproduce_generalist
+        from raea.eval.reproduce.generalist_command import GeneralistCmd, reproduce_generalist
 
         suite = argv[0].removesuffix(GENERALIST_SUFFIX)
         return reproduce_generalist(_parse(GeneralistCmd, [*argv[1:], "--suite", suite], f"{prog} {argv[0]}"))
