@@ -149,6 +149,14 @@ def test_the_point_cloud_variants_meet_the_mlp_seeing_the_same(tmp_path):
     assert "- raea-obs-pointcloud vs mlp-obs-pointcloud (" in obs
     assert "- raea-obs-pointcloud vs bc-obs-pointcloud (" in obs
     assert f"- `mlp-obs-pointcloud`: {METHOD_NOTES['mlp-obs-pointcloud']}" in obs
+    # run as main methods (as paper Table 1 is), the same pairs join RAEA's comparisons
+    verdict = _report(tmp_path, cells, methods=methods).split("## Does retrieval help here?")[1]
+    verdict = verdict.split("## ")[0]
+    assert "## Ablation: observation" not in _report(tmp_path, cells, methods=methods)
+    assert "- 10 demos, raea vs mlp-obs-pointcloud (" in verdict
+    assert "- 10 demos, raea-obs-pointcloud vs mlp-obs-pointcloud (" in verdict
+    assert "- 10 demos, mlp-obs-pointcloud vs mlp (" in verdict and "bc vs" not in verdict
+    assert verdict.count("- 10 demos, ") == 5 + 4  # raea vs the five others; the four pairs
 
 
 def test_ablation_table_uses_the_training_seeds_the_variants_have(tmp_path):

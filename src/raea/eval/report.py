@@ -132,7 +132,10 @@ def _references(method: str) -> list[str]:
 def _verdict(
     by_start: Mapping[CellId, Mapping[int, bool]], demos_list: Sequence[int], methods: Sequence[str]
 ) -> list[str]:
-    """One line per (demos, baseline): RAEA against the baseline (:func:`raea.eval.stats.compare`).
+    """One line per (demos, baseline): RAEA against the baseline (:func:`raea.eval.stats.compare`), then
+    each other method against its references among ``methods`` (:func:`_references`: with point-cloud
+    variants run as main methods, paper Table 1's pairs: ``raea-obs-pointcloud`` against
+    ``bc-obs-pointcloud`` and ``mlp-obs-pointcloud``, each of those against the image-only method).
 
     Only the (task, training seed) cells both have count, so a partial run stays honest. Each line gives the
     pooled rates with Wilson intervals, their difference with Newcombe's 95% interval (the paired form, as
@@ -143,8 +146,16 @@ def _verdict(
     """
     lines = []
     for n in demos_list:
-        for m in methods:
-            c = compare(by_start, "raea", m, n) if m != "raea" else None
+        pairs = [("raea", m) for m in methods if m != "raea"]
+        pairs += [
+            (m, ref)
+            for m in methods
+            if m != "raea"
+            for ref in _references(m)
+            if ref != "raea" and ref in methods
+        ]
+        for ours, theirs in pairs:
+            c = compare(by_start, ours, theirs, n)
             if c is not None:
                 lines.append(f"- {n} demos, {format_comparison(c)}")
     return lines
