@@ -76,6 +76,13 @@ def test_point_cloud_mlp_trains_acts_and_rolls_out(tiny_cloud_demos, tiny_demos,
         max_steps=5, progress=False, suite="metaworld",
     )  # fmt: skip
     assert res.cells[0].n == 1  # the env was built with point clouds, as the run's config asks
+    # another workspace box is another run: it is trained again, not kept
+    from raea.sim.base import get_suite
+
+    lo, hi = get_suite("metaworld").pointcloud_bounds
+    box = ",".join(str(v) for v in (*(x - 0.1 for x in lo), *(x + 0.1 for x in hi)))
+    assert main([*argv, "--pointcloud-bounds", box]) == 0
+    assert load_policy(out).cfg.require("pointcloud_bounds")[0][0] == pytest.approx(lo[0] - 0.1)
     # demos without point clouds are refused by name, and nothing is written
     argv = ["baseline", "mlp", "--demos", str(tiny_demos), "--out", str(tmp_path / "no"), "--steps", "5"]
     assert main([*argv, "--observation", "image+pointcloud", "--cache-dir", str(cache)]) == 2

@@ -4,8 +4,8 @@ Frozen EfficientNet-Lite0 pooled features of each camera, concatenated with the 
 task one-hot when trained on several tasks), standardised, go through an MLP that predicts the
 standardised action. With ``observation="image+pointcloud"`` the frame's point cloud joins them, as the
 frozen depth-view vectors RAEA's point-cloud branch sees (paper Table 1's baselines add a point-cloud
-feature to their image branch). It is trained by behaviour cloning (MSE) with AdamW, as R3M trains its policy head
-on frozen features. Demo features are cached once (:mod:`raea.baselines.features`).
+feature to their image branch). It is trained by behaviour cloning (MSE) with AdamW, as R3M trains its
+policy head on frozen features. Demo features are cached once (:mod:`raea.baselines.features`).
 """
 
 from __future__ import annotations
@@ -207,20 +207,16 @@ def train_mlp(
         progress=progress,
     )
     out = Path(out)
-    fp = fingerprint(demos, feats, {"mlp": asdict(config)})
+    params: dict[str, Any] = {"mlp": asdict(config)}
+    if pointcloud_bounds is not None:  # the box the clouds were rendered in (image-only runs keep their key)
+        params["pointcloud_bounds"] = [list(map(float, b)) for b in pointcloud_bounds]
+    fp = fingerprint(demos, feats, params)
     if finished_run(out, fp):
         return out
     net, stats, loss = fit_mlp(feats, config, progress)
     out.mkdir(parents=True, exist_ok=True)
     _save_weights(out / MODEL_NAME, net, stats)
-    extra: dict[str, Any] = {
-        "mlp": asdict(config),
-        "final_loss": loss,
-        "frames": len(feats.actions),
-        "build_fingerprint": fp,
-    }
-    if pointcloud_bounds is not None:
-        extra["pointcloud_bounds"] = [list(map(float, b)) for b in pointcloud_bounds]
+    extra = {**params, "final_loss": loss, "frames": len(feats.actions), "build_fingerprint": fp}
     return finish_run(out, run_config("mlp", demos, feats, config.seed, extra))
 
 
