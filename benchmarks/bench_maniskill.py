@@ -4,8 +4,10 @@ For each task of ``raea.sim.maniskill`` (all five by default), from seeds ``--se
 --seed-base + N - 1`` without rendering: whether ManiSkill's motion-planning solution succeeds (the
 plan, in joint positions) and whether raea's expert, tracking it in ``pd_ee_delta_pose``, succeeds in
 the environment raea collects from; the steps to success; the planning time per episode; and the
-state-only step time. With ``--render-steps K`` it also times K rendered steps per task with both default
-cameras at ``--size`` and with the ``base_camera`` alone. Run it in ``.venv-maniskill``:
+state-only step time. With ``--render-steps K`` it also times K rendered steps per task (the median step)
+with both default cameras at ``--size``, with the ``base_camera`` alone, and with both cameras drawing
+ManiSkill's own robot meshes instead of raea's simplified ones (``raea.sim.maniskill.meshes``). Run it in
+``.venv-maniskill``:
 
     .venv-maniskill/bin/python benchmarks/bench_maniskill.py --seeds 20 --render-steps 40 \
         --out benchmarks/results/maniskill_expert.json
@@ -50,17 +52,22 @@ def expert_episode(env, seed: int) -> dict:
     }
 
 
-def render_ms(task: str, cameras: list[str], size: int, steps: int) -> float:
+def render_ms(task: str, cameras: list[str], size: int, steps: int, mesh_keep: float | None = None) -> float:
+    """Median milliseconds of a rendered expert step (``mesh_keep``: the robot's mesh detail; None: raea's)."""
     from raea.sim.maniskill import ManiSkillEnv
+    from raea.sim.maniskill.meshes import ROBOT_MESH_KEEP
 
-    with ManiSkillEnv(task, cameras=cameras, size=size) as env:
+    keep = ROBOT_MESH_KEEP if mesh_keep is None else mesh_keep
+    with ManiSkillEnv(task, cameras=cameras, size=size, robot_mesh_keep=keep) as env:
         obs = env.reset(0)
         for _ in range(3):
             obs, *_ = env.step(env.expert_action(obs))
-        t0 = time.perf_counter()
+        times = []
         for _ in range(steps):
+            t0 = time.perf_counter()
             obs, *_ = env.step(env.expert_action(obs))
-        return 1e3 * (time.perf_counter() - t0) / steps
+            times.append(time.perf_counter() - t0)
+        return 1e3 * float(np.median(times))
 
 
 def main() -> None:
@@ -84,7 +91,7 @@ def main() -> None:
         "tasks": {},
     }
     print(
-        f"{'task':<18} {'plan ok':>8} {'expert ok':>10} {'median steps':>13} {'plan s':>7} {'step ms':>8} {'2 cams ms':>10} {'base ms':>8}"
+        f"{'task':<18} {'plan ok':>8} {'expert ok':>10} {'median steps':>13} {'plan s':>7} {'step ms':>8} {'2 cams ms':>10} {'base ms':>8} {'full mesh':>10}"
     )
     for task in SUITE.resolve_tasks(args.tasks):
         with ManiSkillEnv(task, render=False) as env:
@@ -103,12 +110,19 @@ def main() -> None:
                 task, list(SUITE.default_cameras), args.size, args.render_steps
             )
             row["render_ms_base"] = render_ms(task, ["base_camera"], args.size, args.render_steps)
+            row["render_ms_two_cameras_full_mesh"] = render_ms(
+                task, list(SUITE.default_cameras), args.size, args.render_steps, mesh_keep=1.0
+            )
         result["tasks"][task] = row
-        two, base = row.get("render_ms_two_cameras"), row.get("render_ms_base")
+        nan = float("nan")
+        two, base, full = (
+            row.get(k, nan)
+            for k in ("render_ms_two_cameras", "render_ms_base", "render_ms_two_cameras_full_mesh")
+        )
         print(
             f"{task:<18} {row['planned']:>4}/{args.seeds:<3} {row['successes']:>6}/{args.seeds:<3} "
             f"{row['median_steps'] or float('nan'):>13.0f} {row['plan_s_median']:>7.2f} {row['step_ms_median']:>8.1f} "
-            f"{two if two is not None else float('nan'):>10.1f} {base if base is not None else float('nan'):>8.1f}",
+            f"{two:>10.1f} {base:>8.1f} {full:>10.1f}",
             flush=True,
         )
     result["load_after"] = os.getloadavg()[0]

@@ -96,6 +96,25 @@ def test_bad_input_is_refused(env64) -> None:
         ManiSkillEnv("pick-cube", pointcloud=True, render=False)
     with pytest.raises(SimError, match="pointcloud_points must be >= 1"):
         ManiSkillEnv("pick-cube", pointcloud=True, pointcloud_points=0)
+    with pytest.raises(SimError, match=r"robot_mesh_keep must be in \(0, 1\].*got 0"):
+        ManiSkillEnv("pick-cube", robot_mesh_keep=0)
+
+
+@needs_maniskill
+def test_the_simplified_robot_draws_a_tenth_of_the_triangles_and_looks_the_same() -> None:
+    from raea.sim.maniskill import ManiSkillEnv
+    from raea.sim.maniskill.meshes import ROBOT_MESH_KEEP, robot_triangles
+
+    seen, triangles = {}, {}
+    for keep in (1.0, ROBOT_MESH_KEEP):
+        with ManiSkillEnv("pick-cube", cameras=["base_camera"], size=96, robot_mesh_keep=keep) as env:
+            seen[keep] = env.reset(5)["images"]["base_camera"].astype(np.float64)
+            triangles[keep] = robot_triangles(env.unwrapped.unwrapped)
+    assert triangles[1.0] > 100_000  # ManiSkill's Panda
+    assert triangles[ROBOT_MESH_KEEP] < 0.15 * triangles[1.0]
+    diff = np.abs(seen[1.0] - seen[ROBOT_MESH_KEEP])
+    assert diff.mean() < 2.0 and (diff.max(axis=-1) > 32).mean() < 0.02  # of 255 levels
+    assert diff.max() > 0  # the simplified meshes were drawn
 
 
 @needs_maniskill

@@ -8,6 +8,7 @@ ManiSkill; the registry's loader (``get_suite("maniskill")``) and :class:`ManiSk
 - :mod:`raea.sim.maniskill.tasks`: the five tasks, task sets, cameras, limits, embodiment, instructions.
 - :mod:`raea.sim.maniskill.runtime`: the private software Vulkan driver SAPIEN needs without a GPU.
 - :mod:`raea.sim.maniskill.env`: :class:`ManiSkillEnv` (one task, seeded resets, two cameras).
+- :mod:`raea.sim.maniskill.meshes`: the robot's visual meshes simplified for software rendering.
 - :mod:`raea.sim.maniskill.expert`: ManiSkill's motion-planning solutions, tracked in
   ``pd_ee_delta_pose``.
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 from raea.sim.base import Expert, SeedBases, SimError, SuiteSpec
 from raea.sim.maniskill.env import ManiSkillEnv
+from raea.sim.maniskill.meshes import ROBOT_MESH_KEEP
 from raea.sim.maniskill.tasks import (
     CAMERAS,
     CONTROL_MODE,
@@ -46,6 +48,9 @@ def _fingerprint() -> dict:
         "max_steps": MAX_STEPS,
         "state_dim": STATE_DIM,
         "env_ids": dict(ENV_IDS),
+        # images are rendered from simplified robot meshes (raea.sim.maniskill.meshes)
+        "robot_mesh_keep": ROBOT_MESH_KEEP,
+        "fast_simplification": md.version("fast-simplification"),
     }
 
 

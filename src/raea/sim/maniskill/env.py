@@ -10,6 +10,7 @@ import numpy as np
 
 from raea.sim.base import RenderedEnv, SimError, crop_and_sample
 from raea.sim.maniskill.expert import PlanExpert
+from raea.sim.maniskill.meshes import ROBOT_MESH_KEEP, check_keep, simplify_robot_meshes
 from raea.sim.maniskill.runtime import setup
 from raea.sim.maniskill.tasks import (
     CONTROL_MODE,
@@ -42,6 +43,8 @@ class ManiSkillEnv(RenderedEnv):
             (deterministic per step).
         pointcloud_points: number of points per cloud.
         render: render images at all; ``False`` gives state-only observations (fast).
+        robot_mesh_keep: fraction of the robot's visual-mesh triangles drawn (1.0: ManiSkill's own
+            meshes; see :mod:`raea.sim.maniskill.meshes`). Applied before the first rendered frame.
     """
 
     max_steps: int = MAX_STEPS
@@ -56,8 +59,10 @@ class ManiSkillEnv(RenderedEnv):
         pointcloud: bool = False,
         pointcloud_points: int = 1024,
         render: bool = True,
+        robot_mesh_keep: float = ROBOT_MESH_KEEP,
     ) -> None:
         check_task(task)
+        self.robot_mesh_keep = check_keep(robot_mesh_keep)
         self._set_options(
             task,
             size=size,
@@ -87,6 +92,7 @@ class ManiSkillEnv(RenderedEnv):
         )
         self._renderer = self._env if render else None
         self._render_enabled = bool(render)
+        self._meshes_ready = self.robot_mesh_keep >= 1.0
         self._expert = PlanExpert(task)
         self._seed = 0
         self._steps = 0
@@ -149,6 +155,9 @@ class ManiSkillEnv(RenderedEnv):
         obs: dict[str, Any] = {"proprio": proprio, "state": state, "images": {}}
         if self._renderer is None or not self._render_enabled:
             return obs
+        if not self._meshes_ready:
+            simplify_robot_meshes(u, self.robot_mesh_keep)
+            self._meshes_ready = True
         images = {}
         geometry = self.depth or self.pointcloud
         if "base_camera" in self.cameras or geometry:

@@ -1,0 +1,131 @@
+"""The robot's visual meshes, simplified for software rendering (:func:`simplify_robot_meshes`).
+
+Without a GPU, SAPIEN renders through Mesa's lavapipe, whose cost is the triangles it draws, not the
+pixels: the Panda's visual meshes (~137k triangles, 88% of the scene's) take ~30 ms of a ~37 ms
+128² camera frame here, at 32² as at 128². Simplified to :data:`ROBOT_MESH_KEEP` of their triangles
+(quadric decimation, ``fast-simplification``), a frame takes about a third of the time, and the images
+barely change (a mean absolute difference of ~0.5 of 255 levels at 128²; see BENCHMARKS.md). Physics is
+untouched: collision shapes are separate from visual meshes, so demonstrations and the expert are the
+same. Every camera sees the simplified robot, so demos and rollouts render alike; the suite's
+fingerprint records it, so a collection begun with ManiSkill's own meshes is not resumed with these.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from raea.sim.base import SimError
+
+ROBOT_MESH_KEEP = 0.1
+"""Fraction of the robot's visual-mesh triangles kept (1.0: ManiSkill's own meshes)."""
+
+MIN_TRIANGLES = 1000
+"""Mesh parts with fewer triangles (fingers, small parts) are left as they are."""
+
+_TEXTURES = ("base_color", "emission", "metallic", "normal", "roughness", "transmission")
+
+
+@dataclass(frozen=True)
+class MeshStats:
+    """Triangles of the robot's visual meshes before and after :func:`simplify_robot_meshes`."""
+
+    before: int
+    after: int
+
+
+def check_keep(keep: float) -> float:
+    """``keep`` as a float in (0, 1]; raises :class:`SimError` otherwise."""
+    k = float(keep)
+    if not 0.0 < k <= 1.0:
+        raise SimError(f"robot_mesh_keep must be in (0, 1] (the fraction of triangles kept), got {keep!r}")
+    return k
+
+
+def _textured(material: Any) -> bool:
+    return any(getattr(material, f"{t}_texture", None) is not None for t in _TEXTURES)
+
+
+def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals of a triangle mesh."""
+    face = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    out = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(out, f[:, k], face)
+    return (out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+
+
+def _simplified(part: Any, keep: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``part``'s mesh with about ``keep`` of its triangles: vertices welded by position (the file's
+    seams would otherwise stay unsimplified), quadric-decimated, smooth normals recomputed."""
+    import fast_simplification
+
+    v = np.asarray(part.get_vertices(), np.float32)
+    f = np.asarray(part.get_triangles(), np.int64)
+    welded, inverse = np.unique(np.round(v, 6), axis=0, return_inverse=True)
+    faces = inverse.reshape(-1)[f].astype(np.int32)
+    pts, tris = fast_simplification.simplify(welded, faces, target_reduction=1.0 - keep)
+    pts, tris = np.asarray(pts, np.float32), np.asarray(tris, np.uint32)
+    return pts, tris, _vertex_normals(pts, tris.astype(np.int64))
+
+
+def _robot_bodies(env: Any) -> list[Any]:
+    """The enabled render bodies of ``env``'s robot links (an unwrapped ManiSkill3 CPU environment)."""
+    links = set(env.agent.robot.links_map)
+    system = env.scene.sub_scenes[0].render_system
+    bodies = [b for b in list(system.render_bodies) if b.entity is not None and b.entity.name in links]
+    if not bodies:
+        raise SimError(f"found no render body of the robot's links {sorted(links)}")
+    return bodies
+
+
+def robot_triangles(env: Any) -> int:
+    """Triangles of the robot's visual meshes that ``env`` draws now."""
+    return sum(len(p.get_triangles()) for b in _robot_bodies(env) for s in b.render_shapes for p in s.parts)
+
+
+def simplify_robot_meshes(env: Any, keep: float = ROBOT_MESH_KEEP) -> MeshStats:
+    """Replaces the visual meshes of ``env``'s robot links by simplified ones, in place.
+
+    ``env`` is an unwrapped ManiSkill3 CPU environment with one sub-scene. Each link's render body is
+    disabled and a new one carrying the simplified parts (same materials, poses and scales) is added to
+    the link's entity; parts with fewer than :data:`MIN_TRIANGLES` triangles or with textures are copied
+    unchanged. Deterministic: the same meshes give the same result.
+
+    Raises:
+        SimError: ``keep`` outside (0, 1], or no render body of the robot's links is found.
+    """
+    import sapien.render as sr
+
+    keep = check_keep(keep)
+    before = after = 0
+    for body in _robot_bodies(env):
+        new = sr.RenderBodyComponent()
+        for shape in body.render_shapes:
+            for part in shape.parts:
+                n = len(part.get_triangles())
+                before += n
+                if keep >= 1.0 or n < MIN_TRIANGLES or _textured(part.material):
+                    v = np.asarray(part.get_vertices(), np.float32)
+                    f = np.asarray(part.get_triangles(), np.uint32)
+                    normals = np.asarray(part.get_vertex_normal(), np.float32)
+                    if normals.shape != v.shape:
+                        normals = _vertex_normals(v, f.astype(np.int64))
+                    uvs = np.asarray(part.get_vertex_uv(), np.float32)
+                    if uvs.shape != (len(v), 2):
+                        uvs = np.zeros((len(v), 2), np.float32)
+                else:
+                    v, f, normals = _simplified(part, keep)
+                    uvs = np.zeros((len(v), 2), np.float32)  # untextured: uvs are never read
+                after += len(f)
+                copy = sr.RenderShapeTriangleMesh(v, f, normals, uvs, part.material)
+                copy.local_pose = shape.local_pose
+                copy.scale = shape.scale
+                copy.front_face = shape.front_face
+                new.attach(copy)
+        new.name = body.name
+        body.entity.add_component(new)
+        body.disable()
+    return MeshStats(before, after)
