@@ -6,11 +6,15 @@ plan, in joint positions) and whether raea's expert, tracking it in ``pd_ee_delt
 the environment raea collects from; the steps to success; the planning time per episode; and the
 state-only step time. With ``--render-steps K`` it also times K rendered steps per task (the median step)
 with both default cameras at ``--size``, with the ``base_camera`` alone, and with both cameras drawing
-ManiSkill's own robot meshes instead of raea's simplified ones (``raea.sim.maniskill.meshes``). Run it in
-``.venv-maniskill``:
+ManiSkill's own robot meshes instead of raea's simplified ones (``raea.sim.maniskill.meshes``).
+
+``--candidates`` probes tasks outside the suite whose solutions ship with ManiSkill (:data:`CANDIDATES`)
+the same way, state-only: whether they would make good suite tasks. Run it in ``.venv-maniskill``:
 
     .venv-maniskill/bin/python benchmarks/bench_maniskill.py --seeds 20 --render-steps 40 \
         --out benchmarks/results/maniskill_expert.json
+    .venv-maniskill/bin/python benchmarks/bench_maniskill.py --candidates all --seeds 10 \
+        --out benchmarks/results/maniskill_candidates.json
 """
 
 from __future__ import annotations
@@ -23,6 +27,28 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+CANDIDATES: dict[str, tuple[str, str]] = {
+    "plug-charger": ("PlugCharger-v1", "solvePlugCharger"),
+    "place-sphere": ("PlaceSphere-v1", "solvePlaceSphere"),
+    "stack-pyramid": ("StackPyramid-v1", "solveStackPyramid"),
+    "pull-cube-tool": ("PullCubeTool-v1", "solvePullCubeTool"),
+    "peg-insertion-side": ("PegInsertionSide-v1", "solvePegInsertionSide"),
+}
+"""Tasks not in the suite: name -> (ManiSkill environment id, its solution's name)."""
+
+
+def add_candidates(spec: str) -> list[str]:
+    """Registers the named :data:`CANDIDATES` (comma list, or ``all``) for this process only."""
+    from raea.sim.maniskill import tasks
+
+    names = list(CANDIDATES) if spec == "all" else [n for n in spec.split(",") if n]
+    unknown = [n for n in names if n not in CANDIDATES]
+    if unknown or not names:
+        raise SystemExit(f"--candidates: unknown {unknown or spec!r}; known: all, {', '.join(CANDIDATES)}")
+    for name in names:
+        tasks.ENV_IDS[name], tasks.SOLUTIONS[name] = CANDIDATES[name]
+    return names
 
 
 def expert_episode(env, seed: int) -> dict:
@@ -77,6 +103,7 @@ def main() -> None:
     ap.add_argument("--seed-base", type=int, default=0)
     ap.add_argument("--render-steps", type=int, default=0, help="rendered steps timed per task (0: none)")
     ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--candidates", default="", help="probe these tasks outside the suite instead (or all)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     if not 1 <= args.seeds <= 1000 or not 0 <= args.render_steps <= 1000:
@@ -93,7 +120,8 @@ def main() -> None:
     print(
         f"{'task':<18} {'plan ok':>8} {'expert ok':>10} {'median steps':>13} {'plan s':>7} {'step ms':>8} {'2 cams ms':>10} {'base ms':>8} {'full mesh':>10}"
     )
-    for task in SUITE.resolve_tasks(args.tasks):
+    names = add_candidates(args.candidates) if args.candidates else SUITE.resolve_tasks(args.tasks)
+    for task in names:
         with ManiSkillEnv(task, render=False) as env:
             eps = [expert_episode(env, args.seed_base + i) for i in range(args.seeds)]
         ok = [e for e in eps if e["success_step"] is not None]

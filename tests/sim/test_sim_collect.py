@@ -69,7 +69,7 @@ def test_round_trip_through_the_store(in_process: Path) -> None:
         with MetaWorldEnv(TASK, cameras=("corner", "topview"), size=64, render=j == 0) as env:
             obs, actions, success, first = rollout(env, int(ep.seed), stop_after=10)
         assert first is not None and len(actions) == ep.length == first + 11
-        np.testing.assert_array_equal(ep.actions, actions)
+        np.testing.assert_array_equal(ep.actions, actions.astype(np.float32))
         np.testing.assert_array_equal(ep.proprio, np.stack([o["proprio"] for o in obs]))
         if j == 0:  # lossless video: frames come back bit-exact
             np.testing.assert_array_equal(ep.images["corner"], np.stack([o["images"]["corner"] for o in obs]))
@@ -188,3 +188,21 @@ def test_resume_after_the_process_is_killed(tmp_path: Path) -> None:
     assert 1 <= len(done) <= 4 and done == [f"{TASK}/{j:06d}" for j in range(len(done))]
     collect(_cfg(out, episodes=4, cameras="corner", size=32))
     assert _ids(out) == [f"{TASK}/{j:06d}" for j in range(4)]
+
+
+def test_a_replayed_rollout_takes_the_same_steps_without_asking_the_expert() -> None:
+    from toy_suite import ToyEnv
+
+    env = ToyEnv("reach-right")
+    env.set_rendering(False)
+    obs, actions, success, first = rollout(env, 7, stop_after=3)
+    assert first is not None and len(actions) == first + 4 and success[first]
+    asked = []
+    env.expert_action = lambda o: asked.append(o)  # type: ignore[method-assign]
+    env.set_rendering(True)
+    seen, again, flags, first_again = rollout(env, 7, stop_after=3, replay=actions)
+    assert asked == [] and first_again == first
+    np.testing.assert_array_equal(again, actions)
+    np.testing.assert_array_equal(flags, success)
+    np.testing.assert_array_equal(np.stack([o["proprio"] for o in seen]), np.stack([o["proprio"] for o in obs]))
+    assert seen[0]["images"] and not obs[0]["images"]

@@ -147,27 +147,33 @@ def episode_id(task: str, index: int) -> str:
     return f"{task}/{index:06d}"
 
 
-def rollout(env: Any, seed: int, stop_after: int) -> tuple[list[dict], np.ndarray, np.ndarray, int | None]:
+def rollout(
+    env: Any, seed: int, stop_after: int, *, replay: np.ndarray | None = None
+) -> tuple[list[dict], np.ndarray, np.ndarray, int | None]:
     """Runs the expert from ``reset(seed)`` until ``stop_after`` steps after first success or the limit.
 
+    With ``replay`` (the actions of an earlier rollout from the same seed), steps those actions instead of
+    asking the expert: the same physics, without the expert's work (a motion planner's) a second time.
+
     Returns:
-        (observations, actions ``(T, 4)``, success flags ``(T,)``, first success step or ``None``);
-        ``actions[t]`` is taken after ``observations[t]`` and ``success[t]`` is the flag it produced.
+        (observations, actions ``(T, A)`` as the expert gave them, success flags ``(T,)``, first success
+        step or ``None``); ``actions[t]`` is taken after ``observations[t]`` and ``success[t]`` is the flag
+        it produced.
     """
     obs = env.reset(seed)
     observations, actions, flags = [], [], []
     first: int | None = None
-    for t in range(env.max_steps):
-        action = env.expert_action(obs)
+    for t in range(env.max_steps if replay is None else len(replay)):
+        action = env.expert_action(obs) if replay is None else replay[t]
         observations.append(obs)
         actions.append(action)
         obs, _, success, _ = env.step(action)
         flags.append(success)
         if success and first is None:
             first = t
-        if first is not None and t >= first + stop_after:
+        if replay is None and first is not None and t >= first + stop_after:
             break
-    return observations, np.stack(actions).astype(np.float32), np.asarray(flags, bool), first
+    return observations, np.stack(actions), np.asarray(flags, bool), first
 
 
 def build_episode(
@@ -198,7 +204,7 @@ def build_episode(
         instructions=list(spec.instructions(task)),
         images=images,
         proprio=np.stack([o["proprio"] for o in observations]).astype(np.float32),
-        actions=actions,
+        actions=np.asarray(actions, np.float32),
         depth=depth,
         pointcloud=cloud,
         audio=audio,
@@ -236,7 +242,8 @@ class _Worker:
         self.task = task
 
     def run(self, job: tuple[str, int]) -> EpisodeResult:
-        """Collects episode ``index`` of ``task``: dry-runs candidate seeds without rendering, then records."""
+        """Collects episode ``index`` of ``task``: dry-runs candidate seeds without rendering, then records
+        the successful seed's actions again, rendered."""
         task, index = job
         if task != self.task:
             self._switch(task)
@@ -248,8 +255,8 @@ class _Worker:
             steps += len(acts)
             if first is None:
                 continue
-            env.set_rendering(True)
-            obs, acts, flags, first_again = rollout(env, seed, cfg.stop_after)
+            env.set_rendering(True)  # the same actions again, rendered
+            obs, acts, flags, first_again = rollout(env, seed, cfg.stop_after, replay=acts)
             steps += len(acts)
             if first_again != first:  # physics should not depend on rendering; never keep a mismatch
                 continue
