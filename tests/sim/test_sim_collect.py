@@ -204,5 +204,7 @@ def test_a_replayed_rollout_takes_the_same_steps_without_asking_the_expert() -> 
     assert asked == [] and first_again == first
     np.testing.assert_array_equal(again, actions)
     np.testing.assert_array_equal(flags, success)
-    np.testing.assert_array_equal(np.stack([o["proprio"] for o in seen]), np.stack([o["proprio"] for o in obs]))
+    np.testing.assert_array_equal(
+        np.stack([o["proprio"] for o in seen]), np.stack([o["proprio"] for o in obs])
+    )
     assert seen[0]["images"] and not obs[0]["images"]
