@@ -2,8 +2,9 @@
 
 Five rigid-body tasks of ManiSkill3's Panda whose motion-planning solutions ship with ManiSkill and run
 offline on the CPU: PickCube, StackCube (the paper's Table 1 tasks), PushCube, PullCube and
-LiftPegUpright. PegInsertionSide has a solution too, but its planner failed on 4 of 6 seeds here
-(PlugCharger's has not been tried); PickSingleYCB needs a model download and ManiSkill2's soft-body tasks
+LiftPegUpright. PlugCharger, PullCubeTool, StackPyramid, PlaceSphere and PegInsertionSide have solutions
+too, but their tracked experts succeeded on only 3-7 of 10 seeds here (``benchmarks/bench_maniskill.py
+--candidates all``); PickSingleYCB needs a model download and ManiSkill2's soft-body tasks
 (Fill, Hang, Excavate) a GPU renderer and CUDA: neither can run on this kind of machine.
 """
 
