@@ -74,6 +74,26 @@ def test_the_expert_solves_a_task_and_rendering_leaves_the_physics_alone(env64) 
 
 
 @needs_maniskill
+def test_a_saved_state_draws_the_frame_the_stepped_simulation_drew(env64) -> None:
+    env64.set_rendering(True)
+    obs = env64.reset(4)
+    stepped, snaps = [], []
+    for _ in range(12):
+        stepped.append(obs)
+        snaps.append(env64.snapshot())
+        obs, *_ = env64.step(env64.expert_action(obs))
+    for t in (11, 0, 6):  # in any order: a snapshot holds the whole state
+        drawn = env64.render_snapshot(snaps[t], t)
+        for cam in CAMERAS:
+            a, b = stepped[t]["images"][cam].astype(int), drawn["images"][cam].astype(int)
+            assert (np.abs(a - b).max(axis=-1) > 0).sum() <= 8  # of 4,096 pixels: float32 link poses
+    moved = np.abs(stepped[11]["images"]["base_camera"].astype(int) - stepped[0]["images"]["base_camera"])
+    assert (moved.max(axis=-1) > 0).sum() > 50  # the frames compared differ from each other
+    with pytest.raises(SimError, match="call reset"):
+        env64.step(np.zeros(7))
+
+
+@needs_maniskill
 def test_resets_are_seeded(env64) -> None:
     a, b, c = env64.reset(5), env64.reset(5), env64.reset(6)
     np.testing.assert_array_equal(a["state"], b["state"])
@@ -101,15 +121,32 @@ def test_bad_input_is_refused(env64) -> None:
 
 
 @needs_maniskill
-def test_the_simplified_robot_draws_a_tenth_of_the_triangles_and_looks_the_same() -> None:
+def test_the_simplified_robot_and_ground_draw_few_triangles_and_look_the_same() -> None:
     from raea.sim.maniskill import ManiSkillEnv
-    from raea.sim.maniskill.meshes import ROBOT_MESH_KEEP, robot_triangles
+    from raea.sim.maniskill.meshes import GROUND_QUADS, ROBOT_MESH_KEEP, coarsen_ground, robot_triangles
+
+    def ground_triangles(u) -> int:
+        bodies = u.scene.sub_scenes[0].render_system.render_bodies
+        return sum(
+            len(p.get_triangles())
+            for b in bodies
+            if b.entity.name.endswith("ground") and b.is_enabled
+            for s in b.render_shapes
+            for p in s.parts
+        )
 
     seen, triangles = {}, {}
     for keep in (1.0, ROBOT_MESH_KEEP):
         with ManiSkillEnv("pick-cube", cameras=["base_camera"], size=96, robot_mesh_keep=keep) as env:
             seen[keep] = env.reset(5)["images"]["base_camera"].astype(np.float64)
-            triangles[keep] = robot_triangles(env.unwrapped.unwrapped)
+            u = env.unwrapped.unwrapped
+            triangles[keep] = robot_triangles(u)
+            if keep == 1.0:  # ManiSkill's own ground, then the coarse one: the same image
+                assert ground_triangles(u) == 20_000
+                assert coarsen_ground(u) == 1 and ground_triangles(u) == 2 * GROUND_QUADS**2
+                coarse = env.reset(5)["images"]["base_camera"].astype(np.float64)
+                assert np.abs(coarse - seen[keep]).mean() < 0.01
+                assert coarsen_ground(u) == 0  # nothing left to coarsen
     assert triangles[1.0] > 100_000  # ManiSkill's Panda
     assert triangles[ROBOT_MESH_KEEP] < 0.15 * triangles[1.0]
     diff = np.abs(seen[1.0] - seen[ROBOT_MESH_KEEP])

@@ -18,6 +18,7 @@ from raea.sim.collect import (
     collect,
     episode_id,
     episode_seed,
+    render_snapshots,
     rollout,
 )
 from raea.sim.metaworld import EVAL_SEED_BASE, MetaWorldEnv
@@ -208,3 +209,32 @@ def test_a_replayed_rollout_takes_the_same_steps_without_asking_the_expert() -> 
         np.stack([o["proprio"] for o in seen]), np.stack([o["proprio"] for o in obs])
     )
     assert seen[0]["images"] and not obs[0]["images"]
+
+
+def test_a_dry_run_s_saved_states_are_drawn_without_stepping_again() -> None:
+    from toy_suite import GOALS, ToyEnv
+
+    class SnapshotToy(ToyEnv):
+        renders_snapshots = True
+
+        def snapshot(self) -> tuple[np.ndarray, int]:
+            return self._pos.copy(), self._steps
+
+        def render_snapshot(self, snap: tuple[np.ndarray, int], step: int) -> dict:
+            self._pos = snap[0].copy()
+            assert snap[1] == step
+            return {"images": {c: self._draw(c, np.asarray(GOALS[self.task])) for c in self.cameras}}
+
+    env = SnapshotToy("reach-up", cameras=("above", "tilted"))
+    env.set_rendering(True)
+    seen, *_ = rollout(env, 9, stop_after=2)
+    env.set_rendering(False)
+    snaps: list = []
+    obs, _, _, first = rollout(env, 9, stop_after=2, snapshots=snaps)
+    assert first is not None and len(snaps) == len(obs) == len(seen) and not obs[0]["images"]
+    env.step = None  # type: ignore[assignment,method-assign]  (drawing must not step)
+    render_snapshots(env, obs, snaps)
+    for a, b in zip(seen, obs, strict=True):
+        for cam in ("above", "tilted"):
+            np.testing.assert_array_equal(a["images"][cam], b["images"][cam])
+        np.testing.assert_array_equal(a["proprio"], b["proprio"])

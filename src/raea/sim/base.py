@@ -96,6 +96,10 @@ class RenderedEnv(abc.ABC):
     _env: Any
     _renderer: Any
     _render_enabled: bool
+    renders_snapshots: bool = False
+    """Whether the env draws a past step's frame from its saved state (``snapshot()`` during the step,
+    ``render_snapshot(snapshot, step)`` later), so collection renders a dry run's own states instead of
+    stepping its actions again."""
 
     @property
     def rendering(self) -> bool:

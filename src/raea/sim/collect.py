@@ -148,12 +148,19 @@ def episode_id(task: str, index: int) -> str:
 
 
 def rollout(
-    env: Any, seed: int, stop_after: int, *, replay: np.ndarray | None = None
+    env: Any,
+    seed: int,
+    stop_after: int,
+    *,
+    replay: np.ndarray | None = None,
+    snapshots: list | None = None,
 ) -> tuple[list[dict], np.ndarray, np.ndarray, int | None]:
     """Runs the expert from ``reset(seed)`` until ``stop_after`` steps after first success or the limit.
 
     With ``replay`` (the actions of an earlier rollout from the same seed), steps those actions instead of
     asking the expert: the same physics, without the expert's work (a motion planner's) a second time.
+    With ``snapshots`` (a list, for an env that ``renders_snapshots``), appends ``env.snapshot()`` at
+    every observation, so that :func:`render_snapshots` can draw them later.
 
     Returns:
         (observations, actions ``(T, A)`` as the expert gave them, success flags ``(T,)``, first success
@@ -166,6 +173,8 @@ def rollout(
     for t in range(env.max_steps if replay is None else len(replay)):
         action = env.expert_action(obs) if replay is None else replay[t]
         observations.append(obs)
+        if snapshots is not None:
+            snapshots.append(env.snapshot())
         actions.append(action)
         obs, _, success, _ = env.step(action)
         flags.append(success)
@@ -174,6 +183,13 @@ def rollout(
         if replay is None and first is not None and t >= first + stop_after:
             break
     return observations, np.stack(actions), np.asarray(flags, bool), first
+
+
+def render_snapshots(env: Any, observations: list[dict], snapshots: Sequence[Any]) -> None:
+    """Adds to each of a state-only rollout's ``observations`` the images (and depth / point cloud) that
+    ``env`` draws from its snapshot, without stepping the physics again."""
+    for step, (obs, snap) in enumerate(zip(observations, snapshots, strict=True)):
+        obs.update(env.render_snapshot(snap, step))
 
 
 def build_episode(
@@ -242,8 +258,9 @@ class _Worker:
         self.task = task
 
     def run(self, job: tuple[str, int]) -> EpisodeResult:
-        """Collects episode ``index`` of ``task``: dry-runs candidate seeds without rendering, then records
-        the successful seed's actions again, rendered."""
+        """Collects episode ``index`` of ``task``: dry-runs candidate seeds without rendering, then renders
+        the successful seed's saved states (an env that ``renders_snapshots``) or steps its actions
+        again, rendered."""
         task, index = job
         if task != self.task:
             self._switch(task)
@@ -251,11 +268,17 @@ class _Worker:
         for attempt in range(MAX_TRIES):
             seed = episode_seed(cfg.seed, task, index, attempt, cfg.spec.eval_seed_base)
             env.set_rendering(False)
-            _, acts, _, first = rollout(env, seed, cfg.stop_after)
+            snaps: list | None = [] if getattr(env, "renders_snapshots", False) else None
+            obs, acts, flags, first = rollout(env, seed, cfg.stop_after, snapshots=snaps)
             steps += len(acts)
             if first is None:
                 continue
-            env.set_rendering(True)  # the same actions again, rendered
+            env.set_rendering(True)
+            if snaps is not None:  # the dry run's own states, drawn: no physics a second time
+                render_snapshots(env, obs, snaps)
+                ep = build_episode(cfg, task, index, seed, obs, acts, flags, self.audio)
+                return EpisodeResult(task, index, ep, attempt, steps)
+            # the same actions again, rendered
             obs, acts, flags, first_again = rollout(env, seed, cfg.stop_after, replay=acts)
             steps += len(acts)
             if first_again != first:  # physics should not depend on rendering; never keep a mismatch

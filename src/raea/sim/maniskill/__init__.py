@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from raea.sim.base import Expert, SeedBases, SimError, SuiteSpec
 from raea.sim.maniskill.env import ManiSkillEnv
-from raea.sim.maniskill.meshes import ROBOT_MESH_KEEP
+from raea.sim.maniskill.meshes import GROUND_QUADS, ROBOT_MESH_KEEP
 from raea.sim.maniskill.tasks import (
     CAMERAS,
     CONTROL_MODE,
@@ -48,9 +48,12 @@ def _fingerprint() -> dict:
         "max_steps": MAX_STEPS,
         "state_dim": STATE_DIM,
         "env_ids": dict(ENV_IDS),
-        # images are rendered from simplified robot meshes (raea.sim.maniskill.meshes)
+        # images are rendered from a simplified robot and ground (raea.sim.maniskill.meshes)
         "robot_mesh_keep": ROBOT_MESH_KEEP,
+        "ground_quads": GROUND_QUADS,
         "fast_simplification": md.version("fast-simplification"),
+        # a demo's frames are drawn from its dry run's saved states (ManiSkillEnv.render_snapshot)
+        "images_from": "dry-run states",
     }
 
 

@@ -10,7 +10,7 @@ import numpy as np
 
 from raea.sim.base import RenderedEnv, SimError, crop_and_sample
 from raea.sim.maniskill.expert import PlanExpert
-from raea.sim.maniskill.meshes import ROBOT_MESH_KEEP, check_keep, simplify_robot_meshes
+from raea.sim.maniskill.meshes import ROBOT_MESH_KEEP, check_keep, coarsen_ground, simplify_robot_meshes
 from raea.sim.maniskill.runtime import setup
 from raea.sim.maniskill.tasks import (
     CONTROL_MODE,
@@ -43,11 +43,13 @@ class ManiSkillEnv(RenderedEnv):
             (deterministic per step).
         pointcloud_points: number of points per cloud.
         render: render images at all; ``False`` gives state-only observations (fast).
-        robot_mesh_keep: fraction of the robot's visual-mesh triangles drawn (1.0: ManiSkill's own
-            meshes; see :mod:`raea.sim.maniskill.meshes`). Applied before the first rendered frame.
+        robot_mesh_keep: fraction of the robot's visual-mesh triangles drawn, with the ground drawn
+            coarser (1.0: ManiSkill's own meshes, robot and ground; see :mod:`raea.sim.maniskill.meshes`).
+            Applied before the first rendered frame.
     """
 
     max_steps: int = MAX_STEPS
+    renders_snapshots = True
 
     def __init__(
         self,
@@ -153,10 +155,40 @@ class ManiSkillEnv(RenderedEnv):
         u = self._env.unwrapped
         proprio = _numpy(u.agent.robot.get_qpos()).astype(np.float32).reshape(-1)[:9]
         obs: dict[str, Any] = {"proprio": proprio, "state": state, "images": {}}
-        if self._renderer is None or not self._render_enabled:
-            return obs
+        if self._renderer is not None and self._render_enabled:
+            self._render_into(obs)
+        return obs
+
+    def snapshot(self) -> dict:
+        """The simulator's state now (every actor's and the robot's pose, velocities and joints), from which
+        :meth:`render_snapshot` draws this step's frame."""
+        self._check_open()
+        return self._env.unwrapped.get_state_dict()
+
+    def render_snapshot(self, snapshot: dict, step: int) -> dict:
+        """The rendered part of the observation (``images``, and ``depth`` / ``pointcloud`` as configured)
+        of the step ``step`` whose :meth:`snapshot` this is, drawn without stepping the physics.
+
+        The simulator is left in that state and the episode ends: call :meth:`reset` before stepping again.
+        The robot's links are placed from its joints, so they lie within float32 rounding (1e-7 m) of where
+        the stepped simulation put them; a frame can differ from the stepped one in a few pixels.
+        """
+        self._check_open()
+        if self._renderer is None:
+            raise SimError(f"{self.task}: this env was built with render=False; it cannot render")
+        self._reset_done = False
+        self._env.unwrapped.set_state_dict(snapshot)
+        self._steps = int(step)  # the point cloud's subsample is seeded by (seed, step)
+        out: dict[str, Any] = {}
+        self._render_into(out)
+        return out
+
+    def _render_into(self, obs: dict) -> None:
+        """Sets ``obs``'s images (and depth / point cloud) from the simulator's current state."""
+        u = self._env.unwrapped
         if not self._meshes_ready:
             simplify_robot_meshes(u, self.robot_mesh_keep)
+            coarsen_ground(u)
             self._meshes_ready = True
         images = {}
         geometry = self.depth or self.pointcloud
@@ -175,7 +207,6 @@ class ManiSkillEnv(RenderedEnv):
         if "render_camera" in self.cameras:
             images["render_camera"] = np.ascontiguousarray(_numpy(u.render_rgb_array()))  # goal markers shown
         obs["images"] = {c: images[c] for c in self.cameras}
-        return obs
 
     def _geometry(self, obs: dict, position: np.ndarray, cam2world: np.ndarray) -> None:
         """Depth and the point cloud from the camera-frame positions (OpenGL axes, millimetres)."""

@@ -8,11 +8,15 @@ barely change (a mean absolute difference of ~0.5 of 255 levels at 128²; see BE
 untouched: collision shapes are separate from visual meshes, so demonstrations and the expert are the
 same. Every camera sees the simplified robot, so demos and rollouts render alike; the suite's
 fingerprint records it, so a collection begun with ManiSkill's own meshes is not resumed with these.
+
+The ground is drawn coarser too (:func:`coarsen_ground`): ManiSkill's is a 100 x 100-quad plane whose
+texture coordinates are affine in position, so :data:`GROUND_QUADS` x :data:`GROUND_QUADS` quads carrying
+the same coordinates draw the same image (a mean difference of ~1e-4 of 255 levels) from 0.1% of its
+20,000 triangles.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -25,15 +29,10 @@ ROBOT_MESH_KEEP = 0.1
 MIN_TRIANGLES = 1000
 """Mesh parts with fewer triangles (fingers, small parts) are left as they are."""
 
+GROUND_QUADS = 4
+"""Quads per side of the coarsened ground (ManiSkill's has 100)."""
+
 _TEXTURES = ("base_color", "emission", "metallic", "normal", "roughness", "transmission")
-
-
-@dataclass(frozen=True)
-class MeshStats:
-    """Triangles of the robot's visual meshes before and after :func:`simplify_robot_meshes`."""
-
-    before: int
-    after: int
 
 
 def check_keep(keep: float) -> float:
@@ -86,7 +85,7 @@ def robot_triangles(env: Any) -> int:
     return sum(len(p.get_triangles()) for b in _robot_bodies(env) for s in b.render_shapes for p in s.parts)
 
 
-def simplify_robot_meshes(env: Any, keep: float = ROBOT_MESH_KEEP) -> MeshStats:
+def simplify_robot_meshes(env: Any, keep: float = ROBOT_MESH_KEEP) -> None:
     """Replaces the visual meshes of ``env``'s robot links by simplified ones, in place.
 
     ``env`` is an unwrapped ManiSkill3 CPU environment with one sub-scene. Each link's render body is
@@ -100,32 +99,98 @@ def simplify_robot_meshes(env: Any, keep: float = ROBOT_MESH_KEEP) -> MeshStats:
     import sapien.render as sr
 
     keep = check_keep(keep)
-    before = after = 0
     for body in _robot_bodies(env):
         new = sr.RenderBodyComponent()
         for shape in body.render_shapes:
             for part in shape.parts:
                 n = len(part.get_triangles())
-                before += n
                 if keep >= 1.0 or n < MIN_TRIANGLES or _textured(part.material):
-                    v = np.asarray(part.get_vertices(), np.float32)
-                    f = np.asarray(part.get_triangles(), np.uint32)
-                    normals = np.asarray(part.get_vertex_normal(), np.float32)
-                    if normals.shape != v.shape:
-                        normals = _vertex_normals(v, f.astype(np.int64))
-                    uvs = np.asarray(part.get_vertex_uv(), np.float32)
-                    if uvs.shape != (len(v), 2):
-                        uvs = np.zeros((len(v), 2), np.float32)
-                else:
+                    _attach(new, shape, part, *_copy(part))
+                else:  # untextured: uvs are never read
                     v, f, normals = _simplified(part, keep)
-                    uvs = np.zeros((len(v), 2), np.float32)  # untextured: uvs are never read
-                after += len(f)
-                copy = sr.RenderShapeTriangleMesh(v, f, normals, uvs, part.material)
-                copy.local_pose = shape.local_pose
-                copy.scale = shape.scale
-                copy.front_face = shape.front_face
-                new.attach(copy)
-        new.name = body.name
-        body.entity.add_component(new)
-        body.disable()
-    return MeshStats(before, after)
+                    _attach(new, shape, part, v, f, normals, np.zeros((len(v), 2), np.float32))
+        _replace(body, new)
+
+
+def _replace(body: Any, new: Any) -> None:
+    """Draws ``new`` (a render body) in place of ``body``, on the same entity."""
+    new.name = body.name
+    body.entity.add_component(new)
+    body.disable()
+
+
+def coarsen_ground(env: Any, quads: int = GROUND_QUADS) -> int:
+    """Replaces the visual plane of ``env``'s ground by one of ``quads`` x ``quads`` quads, in place.
+
+    The plane's texture coordinates must be affine in its (x, y) positions (ManiSkill's checkered floor),
+    so that the coarse plane, given the same affine coordinates, draws the same texture. A ground part that
+    is not such a plane is left as it is. Returns the number of parts replaced.
+    """
+    import sapien.render as sr
+
+    system = env.scene.sub_scenes[0].render_system
+    replaced = 0
+    for body in list(system.render_bodies):
+        if body.entity is None or not body.entity.name.endswith("ground") or not body.is_enabled:
+            continue
+        new, coarse = sr.RenderBodyComponent(), 0
+        for shape in body.render_shapes:
+            for part in shape.parts:
+                plane = _coarse_plane(part, quads)
+                coarse += plane is not None
+                _attach(new, shape, part, *(plane if plane is not None else _copy(part)))
+        if coarse:
+            _replace(body, new)
+            replaced += coarse
+    return replaced
+
+
+def _copy(part: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``part``'s vertices, triangles, normals (computed where it has none) and uvs (zeros where none)."""
+    v = np.asarray(part.get_vertices(), np.float32)
+    f = np.asarray(part.get_triangles(), np.uint32)
+    normals = np.asarray(part.get_vertex_normal(), np.float32)
+    if normals.shape != v.shape:
+        normals = _vertex_normals(v, f.astype(np.int64))
+    uvs = np.asarray(part.get_vertex_uv(), np.float32)
+    if uvs.shape != (len(v), 2):
+        uvs = np.zeros((len(v), 2), np.float32)
+    return v, f, normals, uvs
+
+
+def _attach(
+    body: Any, shape: Any, part: Any, v: np.ndarray, f: np.ndarray, normals: np.ndarray, uvs: np.ndarray
+) -> None:
+    """Adds to ``body`` a mesh of ``part``'s material placed as ``shape`` is."""
+    import sapien.render as sr
+
+    copy = sr.RenderShapeTriangleMesh(v, f, normals, uvs, part.material)
+    copy.local_pose = shape.local_pose
+    copy.scale = shape.scale
+    copy.front_face = shape.front_face
+    body.attach(copy)
+
+
+def _coarse_plane(part: Any, quads: int) -> tuple[np.ndarray, ...] | None:
+    """``part`` as ``quads`` x ``quads`` quads spanning its extent (the same winding, normal and affine
+    texture coordinates), or ``None`` where it is not a flat, affinely textured plane."""
+    v, f, normals, uvs = _copy(part)
+    if len(f) <= 2 * quads * quads or np.ptp(v[:, 2]) > 1e-6:
+        return None
+    xy1 = np.c_[v[:, :2], np.ones(len(v))].astype(np.float64)
+    affine, *_ = np.linalg.lstsq(xy1, uvs.astype(np.float64), rcond=None)
+    if np.abs(xy1 @ affine - uvs).max() > 1e-5:
+        return None
+    (x0, y0), (x1, y1) = v[:, :2].min(0), v[:, :2].max(0)
+    g = np.linspace(0.0, 1.0, quads + 1)
+    xx, yy = np.meshgrid(x0 + g * (x1 - x0), y0 + g * (y1 - y0), indexing="ij")
+    pts = np.c_[xx.ravel(), yy.ravel(), np.full(xx.size, v[0, 2])].astype(np.float32)
+    idx = np.arange((quads + 1) ** 2).reshape(quads + 1, quads + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    tris = np.concatenate([np.c_[a, b, c], np.c_[a, c, d]]).astype(np.uint32)
+    f0 = f[0]
+    up = np.cross(v[f0[1]] - v[f0[0]], v[f0[2]] - v[f0[0]])[2]  # keep the original's winding
+    if np.sign(np.cross(pts[b[0]] - pts[a[0]], pts[c[0]] - pts[a[0]])[2]) != np.sign(up):
+        tris = tris[:, ::-1].copy()
+    coarse_uvs = (np.c_[pts[:, :2], np.ones(len(pts))] @ affine).astype(np.float32)
+    return pts, tris, np.tile(normals[0], (len(pts), 1)).astype(np.float32), coarse_uvs
