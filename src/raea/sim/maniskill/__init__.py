@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from raea.sim.base import Expert, SeedBases, SimError, SuiteSpec
 from raea.sim.maniskill.env import ManiSkillEnv
-from raea.sim.maniskill.meshes import GROUND_QUADS, ROBOT_MESH_KEEP
+from raea.sim.maniskill.meshes import GROUND_QUADS, MAX_PART_TRIANGLES, ROBOT_MESH_KEEP
 from raea.sim.maniskill.tasks import (
     CAMERAS,
     CONTROL_MODE,
@@ -50,6 +50,7 @@ def _fingerprint() -> dict:
         "env_ids": dict(ENV_IDS),
         # images are rendered from a simplified robot and ground (raea.sim.maniskill.meshes)
         "robot_mesh_keep": ROBOT_MESH_KEEP,
+        "max_part_triangles": MAX_PART_TRIANGLES,
         "ground_quads": GROUND_QUADS,
         "fast_simplification": md.version("fast-simplification"),
         # a demo's frames are drawn from its dry run's saved states (ManiSkillEnv.render_snapshot)

@@ -17,6 +17,7 @@ the same coordinates draw the same image (a mean difference of ~1e-4 of 255 leve
 
 from __future__ import annotations
 
+import hashlib
 from typing import Any
 
 import numpy as np
@@ -28,6 +29,11 @@ ROBOT_MESH_KEEP = 0.1
 
 MIN_TRIANGLES = 1000
 """Mesh parts with fewer triangles (fingers, small parts) are left as they are."""
+
+MAX_PART_TRIANGLES = 4000
+"""No simplified part keeps more triangles than this: StackCube's Panda carries a wrist camera of 425k
+triangles (three times the rest of the robot), which at :data:`ROBOT_MESH_KEEP` alone would still be most
+of the scene's triangles."""
 
 GROUND_QUADS = 4
 """Quads per side of the coarsened ground (ManiSkill's has 100)."""
@@ -56,6 +62,10 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return (out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)).astype(np.float32)
 
 
+_SIMPLIFIED: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+"""This process's simplified meshes by content and ``keep``: every task's scene holds the same robot."""
+
+
 def _simplified(part: Any, keep: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``part``'s mesh with about ``keep`` of its triangles: vertices welded by position (the file's
     seams would otherwise stay unsimplified), quadric-decimated, smooth normals recomputed."""
@@ -63,11 +73,14 @@ def _simplified(part: Any, keep: float) -> tuple[np.ndarray, np.ndarray, np.ndar
 
     v = np.asarray(part.get_vertices(), np.float32)
     f = np.asarray(part.get_triangles(), np.int64)
-    welded, inverse = np.unique(np.round(v, 6), axis=0, return_inverse=True)
-    faces = inverse.reshape(-1)[f].astype(np.int32)
-    pts, tris = fast_simplification.simplify(welded, faces, target_reduction=1.0 - keep)
-    pts, tris = np.asarray(pts, np.float32), np.asarray(tris, np.uint32)
-    return pts, tris, _vertex_normals(pts, tris.astype(np.int64))
+    key = hashlib.blake2b(v.tobytes() + f.tobytes() + np.float64(keep).tobytes(), digest_size=16).digest()
+    if key not in _SIMPLIFIED:
+        welded, inverse = np.unique(np.round(v, 6), axis=0, return_inverse=True)
+        faces = inverse.reshape(-1)[f].astype(np.int32)
+        pts, tris = fast_simplification.simplify(welded, faces, target_reduction=1.0 - keep)
+        pts, tris = np.asarray(pts, np.float32), np.asarray(tris, np.uint32)
+        _SIMPLIFIED[key] = (pts, tris, _vertex_normals(pts, tris.astype(np.int64)))
+    return _SIMPLIFIED[key]
 
 
 def _robot_bodies(env: Any) -> list[Any]:
@@ -90,8 +103,8 @@ def simplify_robot_meshes(env: Any, keep: float = ROBOT_MESH_KEEP) -> None:
 
     ``env`` is an unwrapped ManiSkill3 CPU environment with one sub-scene. Each link's render body is
     disabled and a new one carrying the simplified parts (same materials, poses and scales) is added to
-    the link's entity; parts with fewer than :data:`MIN_TRIANGLES` triangles or with textures are copied
-    unchanged. Deterministic: the same meshes give the same result.
+    the link's entity. A part keeps ``keep`` of its triangles, at most :data:`MAX_PART_TRIANGLES`; parts
+    with fewer than :data:`MIN_TRIANGLES` triangles or with textures are copied unchanged. Deterministic: the same meshes give the same result.
 
     Raises:
         SimError: ``keep`` outside (0, 1], or no render body of the robot's links is found.
@@ -107,7 +120,7 @@ def simplify_robot_meshes(env: Any, keep: float = ROBOT_MESH_KEEP) -> None:
                 if keep >= 1.0 or n < MIN_TRIANGLES or _textured(part.material):
                     _attach(new, shape, part, *_copy(part))
                 else:  # untextured: uvs are never read
-                    v, f, normals = _simplified(part, keep)
+                    v, f, normals = _simplified(part, min(keep, MAX_PART_TRIANGLES / n))
                     _attach(new, shape, part, v, f, normals, np.zeros((len(v), 2), np.float32))
         _replace(body, new)
 
