@@ -160,8 +160,10 @@ def test_the_point_cloud_sees_the_cube_where_it_is() -> None:
 
     with ManiSkillEnv("pick-cube", cameras=["base_camera"], size=96, depth=True, pointcloud=True) as env:
         obs = env.reset(5)
+        snap = env.snapshot()
         again = env.reset(5)
         cube = env.unwrapped.unwrapped.cube.pose.p.numpy()[0]
+        drawn = env.render_snapshot(snap, 0)  # depth and cloud from a saved state, as collection draws them
     pc = obs["pointcloud"]
     assert pc.shape == (1024, 3) and pc.dtype == np.float32
     low, high = (np.asarray(b) for b in POINTCLOUD_BOUNDS)
@@ -170,6 +172,9 @@ def test_the_point_cloud_sees_the_cube_where_it_is() -> None:
     np.testing.assert_array_equal(pc, again["pointcloud"])
     depth = obs["depth"]["base_camera"]
     assert depth.shape == (96, 96) and 0.1 < depth.min() < 1.0
+    assert (np.abs(drawn["depth"]["base_camera"] - depth) > 1e-3).sum() <= 8
+    assert drawn["pointcloud"].shape == pc.shape
+    assert np.median(np.linalg.norm(drawn["pointcloud"] - pc, axis=1)) < 1e-3
 
 
 @needs_maniskill
