@@ -104,7 +104,8 @@ def simplify_robot_meshes(env: Any, keep: float = ROBOT_MESH_KEEP) -> None:
     ``env`` is an unwrapped ManiSkill3 CPU environment with one sub-scene. Each link's render body is
     disabled and a new one carrying the simplified parts (same materials, poses and scales) is added to
     the link's entity. A part keeps ``keep`` of its triangles, at most :data:`MAX_PART_TRIANGLES`; parts
-    with fewer than :data:`MIN_TRIANGLES` triangles or with textures are copied unchanged. Deterministic: the same meshes give the same result.
+    with fewer than :data:`MIN_TRIANGLES` triangles or with textures are copied unchanged. Deterministic:
+    the same meshes give the same result.
 
     Raises:
         SimError: ``keep`` outside (0, 1], or no render body of the robot's links is found.
