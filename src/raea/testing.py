@@ -83,8 +83,9 @@ class SyntheticCopyTask:
             out[K.PC_TOKENS] = f32(B, c.pointcloud_views, c.obs_dim)
         if c.video_frames:
             out[K.VIDEO_VEC] = f32(B, c.video_frames, c.n_cameras, c.obs_dim)
-        if c.anchored:
+        if c.needs_query_obs:
             out[K.QUERY_OBS_VEC] = f32(B, c.obs_dim)
+        if c.anchored:
             out[K.ANCHOR_ACTIONS] = ret_actions[:, 0].copy()
         return {key: torch.from_numpy(value) for key, value in out.items()}
 

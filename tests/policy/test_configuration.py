@@ -24,6 +24,8 @@ def test_defaults_are_valid_and_round_trip() -> None:
         ({"dropout": 1.5}, "1.5"),
         ({"chunk": 0}, "chunk"),
         ({"use_instruction": False, "use_observation": False, "use_proprio": False}, "at least one"),
+        ({"fragment_tokens": "names"}, "'names'"),
+        ({"fragment_tokens": "status", "status": "no_action_proprio"}, "nothing"),
     ],
 )
 def test_bad_values_are_named(kwargs: dict, needle: str) -> None:
@@ -42,3 +44,14 @@ def test_tokens_per_fragment_follows_status() -> None:
     assert RAEAConfig(fragment_length=L).tokens_per_fragment() == 2 + L + 1 + L + 1
     assert RAEAConfig(fragment_length=L, status="no_proprio").tokens_per_fragment() == 2 + L + 1
     assert RAEAConfig(fragment_length=L, status="no_action_proprio").tokens_per_fragment() == 3
+
+
+def test_tokens_per_fragment_follows_fragment_tokens() -> None:
+    L = 8
+    status = L + 1 + L + 1  # actions, state token, proprio, policy token
+    assert RAEAConfig(fragment_length=L, fragment_tokens="status").tokens_per_fragment() == status
+    assert RAEAConfig(fragment_length=L, fragment_tokens="relative").tokens_per_fragment() == 1 + status
+    assert RAEAConfig(fragment_length=L).tokens_per_fragment() == 2 + status
+    assert RAEAConfig(fragment_tokens="relative").needs_query_obs
+    assert not RAEAConfig(fragment_tokens="relative", k=0).needs_query_obs
+    assert not RAEAConfig(fragment_tokens="status").needs_query_obs

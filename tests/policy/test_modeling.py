@@ -189,3 +189,54 @@ def test_anchoring_needs_its_query_vector_and_retrieval() -> None:
             tiny_config(anchor_lambda=bad)
     with pytest.raises(UserError, match="anchor_scale"):
         tiny_config(anchor_lambda=1.0, anchor_scale=0.0)
+
+
+def test_status_fragments_name_no_task_and_relative_ones_only_the_difference() -> None:
+    """``fragment_tokens``: "status" never reads a fragment's instruction or observation vector;
+    "relative" reads only the fragment's observation minus the query's."""
+    torch.manual_seed(0)
+    blind = tiny_config(fragment_tokens="status", use_observation=False, use_instruction=False)
+    model = RAEAGenerator(blind).eval()
+    assert not any(n.startswith(("ret_instr_proj", "ret_obs_proj")) for n, _ in model.named_parameters())
+    batch = _batch(blind)
+    out = model.predict(batch)
+    other = dict(batch, ret_instr_vec=torch.randn_like(batch["ret_instr_vec"]))
+    other["ret_obs_vec"] = torch.randn_like(batch["ret_obs_vec"])
+    assert torch.equal(model.predict(other), out)
+    moved = dict(batch, ret_actions=batch["ret_actions"].flip(0))
+    assert not torch.allclose(model.predict(moved), out)  # the fragments' actions are read
+
+    rel = tiny_config(fragment_tokens="relative", use_observation=False)
+    model = RAEAGenerator(rel).eval()
+    batch = _batch(rel)
+    out = model.predict(batch)
+    shift = torch.randn(rel.obs_dim)
+    same = dict(batch, query_obs_vec=batch["query_obs_vec"] + shift, ret_obs_vec=batch["ret_obs_vec"] + shift)
+    assert torch.allclose(model.predict(same), out, atol=1e-5)
+    nearer = dict(batch, query_obs_vec=batch["query_obs_vec"] + shift)
+    assert not torch.allclose(model.predict(nearer), out)
+    del batch["query_obs_vec"]
+    with pytest.raises(ValueError, match="query_obs_vec"):
+        model.predict(batch)
+
+
+def test_a_network_blind_but_for_its_memory_learns_to_copy(tmp_path) -> None:
+    """No image, no instruction, fragments without their task's vectors: the copy task's target is the
+    first fragment's actions, so only reading the memory lowers the loss (a chance level near 1)."""
+    from raea.train.trainer import TrainConfig, Trainer
+
+    cfg = tiny_config(
+        fragment_tokens="status",
+        use_observation=False,
+        use_instruction=False,
+        d_model=32,
+        chunk=1,
+        fragment_length=2,
+    )
+    torch.manual_seed(0)
+    model = RAEAGenerator(cfg)
+    task = SyntheticCopyTask(cfg, action_dims=2)
+    tc = TrainConfig(steps=150, batch_size=32, lr=3e-3, progress=False, checkpoint_every=10**6, threads=1)
+    Trainer(model.train(), task, tc, tmp_path, tensorboard=False).train()
+    with torch.no_grad():
+        assert float(model.eval()(task.batch(10**6, 64))[0]) < 0.2

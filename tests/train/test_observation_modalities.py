@@ -78,6 +78,9 @@ def test_observation_spec_is_parsed_and_checked() -> None:
         parse_observation("pointcloud")
     with pytest.raises(UserError, match="twice"):
         parse_observation("image+video+video")
+    assert parse_observation("none") == () and RAEAConfig(use_observation=False).observation == "none"
+    with pytest.raises(UserError, match="'none'"):
+        parse_observation("none+video")
     with pytest.raises(UserError, match="video_frames"):
         RAEAConfig(video_frames=-1)
 

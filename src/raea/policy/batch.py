@@ -90,7 +90,8 @@ class Sample:
         pointcloud: ``(P, obs_dim)`` point-cloud depth-view vectors (``use_pointcloud`` configs).
         video: ``(F, V, obs_dim)`` pooled vectors of past frames, newest first (``video_frames`` configs).
         query_obs: ``(obs_dim,)`` the step's pooled observation vector, camera mean (the retrieval query's;
-            ``anchored`` configs measure the distance to the nearest fragment with it).
+            ``anchored`` configs measure the distance to the nearest fragment with it, ``relative`` fragment
+            tokens are taken from it).
         actions: ``(H, 9)`` padded raw target actions (training only); action_mask: ``(9,)`` bool;
             step_mask: ``(H,)`` bool, valid target steps.
     """
@@ -155,7 +156,7 @@ def collate(
         )
     if config.video_frames:
         out[VIDEO_VEC] = np.stack([_required(s.video, "video", config) for s in samples]).astype(np.float32)
-    if config.anchored:
+    if config.needs_query_obs:
         out[QUERY_OBS_VEC] = np.stack([_required(s.query_obs, "query_obs", config) for s in samples]).astype(
             np.float32
         )

@@ -21,10 +21,14 @@ from raea.schema import MAX_DIM
 
 CrossAttention = Literal["literal", "standard"]
 Status = Literal["all", "no_proprio", "no_action_proprio"]
+FragmentTokens = Literal["all", "status", "relative"]
 
 CROSS_ATTENTION_CHOICES: tuple[str, ...] = ("literal", "standard")
 STATUS_CHOICES: tuple[str, ...] = ("all", "no_proprio", "no_action_proprio")
+FRAGMENT_TOKENS_CHOICES: tuple[str, ...] = ("all", "status", "relative")
 OBSERVATION_MODALITIES: tuple[str, ...] = ("image", "pointcloud", "video")
+NO_OBSERVATION = "none"
+"""``--observation none``: the main branch sees no image (retrieval still queries with the cameras)."""
 DEFAULT_VIDEO_FRAMES = 4
 
 
@@ -40,11 +44,14 @@ def _positive(name: str, value: int) -> None:
 
 
 def parse_observation(spec: str) -> tuple[str, ...]:
-    """``"image+pointcloud"`` -> ``("image", "pointcloud")``: the main-branch observation of paper Table 2.
+    """``"image+pointcloud"`` -> ``("image", "pointcloud")``: the main-branch observation of paper Table 2;
+    ``"none"`` -> ``()``: no image in the main branch (a generalist that must read its memory).
 
     Raises:
         ValueError: an unknown modality (with a suggestion), a repeated one, or no ``image``.
     """
+    if str(spec).strip() == NO_OBSERVATION:
+        return ()
     parts = tuple(p.strip() for p in str(spec).split("+"))
     for p in parts:
         check_choice("observation modality", p, OBSERVATION_MODALITIES)
@@ -52,8 +59,8 @@ def parse_observation(spec: str) -> tuple[str, ...]:
         raise UserError(f"observation {spec!r} names a modality twice")
     if "image" not in parts:
         raise UserError(
-            f"observation {spec!r} has no 'image': the current camera images are always part of the main "
-            "branch (point cloud and video are added to them, as in paper Table 2)"
+            f"observation {spec!r} has no 'image': point cloud and video are added to the current camera "
+            f"images, as in paper Table 2 ({NO_OBSERVATION!r} alone leaves the main branch without images)"
         )
     return parts
 
@@ -88,7 +95,8 @@ class RAEAConfig:
         status: which status information of the retrieved fragments is used (paper Table 3):
             ``"all"``, ``"no_proprio"`` or ``"no_action_proprio"``.
         use_instruction: feed the current instruction token to the main branch (paper Table 2).
-        use_observation: feed the current image tokens to the main branch (paper Table 2).
+        use_observation: feed the current image tokens to the main branch (paper Table 2). Off, the
+            images still make the retrieval query; the generator sees the scene only through its memory.
         use_proprio: feed the current proprio token to the main branch.
         use_pointcloud: feed the current point cloud to the main branch as ``pointcloud_views`` tokens, one
             per depth view of :class:`raea.encoders.PointCloudEncoder` (paper Table 2, "Image + Point Cloud").
@@ -98,6 +106,12 @@ class RAEAConfig:
             episode's first frame).
         video_stride: steps between those frames; the policy must predict every ``video_stride`` steps
             (``n_action_steps``), which is when it sees a frame.
+        fragment_tokens: what a retrieved fragment shows besides its status information (not in the
+            paper): ``"all"``, its instruction and observation vectors (the paper's); ``"status"``,
+            neither, so no fragment names its task and a network trained across tasks must read the
+            fragments' actions and proprio; ``"relative"``, no instruction and the fragment's observation
+            vector minus the query's (what differs between now and the fragment's first frame, in units
+            where a unit vector's entries are about 1).
         anchor_lambda: REGENT's interpolation inside the generator (0 = off): the predicted chunk becomes
             ``w * a_NN + (1 - w) * a_pred`` with ``a_NN`` the first retrieved fragment's actions (step h of
             the chunk from the fragment's step h) and ``w = exp(-anchor_lambda * d / anchor_scale)``,
@@ -133,6 +147,7 @@ class RAEAConfig:
     pointcloud_views: int = 3
     video_frames: int = 0
     video_stride: int = 4
+    fragment_tokens: FragmentTokens = "all"
     anchor_lambda: float = 0.0
     anchor_scale: float = 1.0
 
@@ -171,6 +186,12 @@ class RAEAConfig:
             )
         check_choice("cross_attention", self.cross_attention, CROSS_ATTENTION_CHOICES)
         check_choice("status", self.status, STATUS_CHOICES)
+        check_choice("fragment_tokens", self.fragment_tokens, FRAGMENT_TOKENS_CHOICES)
+        if self.fragment_tokens == "status" and self.status == "no_action_proprio":
+            raise UserError(
+                "fragment_tokens='status' with status='no_action_proprio' leaves a retrieved fragment nothing "
+                "to show (no instruction, observation, actions or proprio)"
+            )
         if not (self.use_instruction or self.use_observation or self.use_proprio):
             raise UserError(
                 "the main branch needs at least one input: use_instruction, use_observation and use_proprio "
@@ -199,9 +220,14 @@ class RAEAConfig:
         """Whether the output is interpolated with the nearest retrieved fragment's (``anchor_lambda``)."""
         return self.anchor_lambda > 0
 
+    @property
+    def needs_query_obs(self) -> bool:
+        """Whether a batch carries the query's pooled observation vector (anchoring, relative fragments)."""
+        return self.anchored or (self.retrieval and self.fragment_tokens == "relative")
+
     def tokens_per_fragment(self) -> int:
         """Tokens one retrieved fragment contributes, policy token included."""
-        n = 2 + 1  # instruction, observation, policy token
+        n = {"all": 2, "relative": 1, "status": 0}[self.fragment_tokens] + 1  # instr, obs; policy token
         if self.status in ("all", "no_proprio"):
             n += self.fragment_length  # action tokens
         if self.status == "all":

@@ -90,8 +90,11 @@ class RAEAGenerator(nn.Module):
         self.main_blocks = nn.ModuleList(Block(d, c.n_heads, c.dropout) for _ in range(c.main_layers))
         # retrieved-policy processor and fusion (absent when k == 0: plain behaviour cloning)
         if c.retrieval:
-            self.ret_instr_proj = FeatureProjection(c.instr_dim, d)
-            self.ret_obs_proj = FeatureProjection(c.obs_dim, d)
+            if c.fragment_tokens == "all":
+                self.ret_instr_proj = FeatureProjection(c.instr_dim, d)
+                self.ret_obs_proj = FeatureProjection(c.obs_dim, d)
+            elif c.fragment_tokens == "relative":  # a difference: no LayerNorm, which would erase its size
+                self.ret_rel_proj = nn.Linear(c.obs_dim, d)
             self.action_enc = MaskedVectorEncoder(d)
             self.ret_proprio_enc = MaskedVectorEncoder(d)
             self.state_token = nn.Parameter(torch.randn(d) * 0.02)
@@ -145,10 +148,16 @@ class RAEAGenerator(nn.Module):
         B, k = valid.shape
         L, d = c.fragment_length, c.d_model
         step = batch[K.RET_STEP_MASK].bool() & valid[..., None]  # (B, k, L)
-        zero = torch.zeros((), dtype=batch[K.RET_INSTR_VEC].dtype)
-        instr = self.ret_instr_proj(torch.where(valid[..., None], batch[K.RET_INSTR_VEC], zero))  # (B, k, d)
-        obs = self.ret_obs_proj(torch.where(valid[..., None], batch[K.RET_OBS_VEC], zero))  # (B, k, d)
-        toks, masks = [instr[:, :, None], obs[:, :, None]], [valid[..., None], valid[..., None]]
+        zero = torch.zeros((), dtype=batch[K.RET_OBS_VEC].dtype)
+        toks: list[Tensor] = []
+        if c.fragment_tokens == "all":
+            toks.append(self.ret_instr_proj(torch.where(valid[..., None], batch[K.RET_INSTR_VEC], zero)))
+            toks.append(self.ret_obs_proj(torch.where(valid[..., None], batch[K.RET_OBS_VEC], zero)))
+        elif c.fragment_tokens == "relative":
+            rel = (batch[K.RET_OBS_VEC] - batch[K.QUERY_OBS_VEC][:, None]) * c.obs_dim**0.5  # (B, k, D)
+            toks.append(self.ret_rel_proj(torch.where(valid[..., None], rel, zero)))
+        toks = [t[:, :, None] for t in toks]  # (B, k, 1, d) each
+        masks = [valid[..., None]] * len(toks)
         if c.status in ("all", "no_proprio"):
             amask = batch[K.RET_ACTION_MASK].bool()[:, :, None, :] & step[..., None]  # (B, k, L, 9)
             toks.append(self.action_enc(batch[K.RET_ACTIONS], amask))  # (B, k, L, d)
@@ -234,7 +243,7 @@ def check_batch(batch: dict[str, Tensor], config: RAEAConfig, *, with_target: bo
         + (list(K.TARGET_KEYS) if with_target else [])
     )
     keys += [K.PC_TOKENS] * config.use_pointcloud + [K.VIDEO_VEC] * (config.video_frames > 0)
-    keys += [K.QUERY_OBS_VEC, K.ANCHOR_ACTIONS] * config.anchored
+    keys += [K.QUERY_OBS_VEC] * config.needs_query_obs + [K.ANCHOR_ACTIONS] * config.anchored
     unused = {K.INSTR_VEC: not config.use_instruction, K.OBS_TOKENS: not config.use_observation}
     keys = [key for key in keys if not unused.get(key, False)]
     missing = [key for key in keys if key not in batch]

@@ -148,7 +148,7 @@ class DemoBatchSource:
                     video=f.pooled[video_indices(int(t), c.video_frames, c.video_stride)]
                     if c.video_frames
                     else None,
-                    query_obs=f.pooled[t].mean(axis=0) if c.anchored else None,
+                    query_obs=f.pooled[t].mean(axis=0) if c.needs_query_obs else None,
                     actions=f.actions[span],
                     action_mask=f.action_mask,
                     step_mask=np.arange(t, t + H) < f.length,

@@ -36,6 +36,7 @@ from raea.policy.batch import check_query_mode
 from raea.policy.configuration_raea import (
     CROSS_ATTENTION_CHOICES,
     DEFAULT_VIDEO_FRAMES,
+    FRAGMENT_TOKENS_CHOICES,
     STATUS_CHOICES,
     RAEAConfig,
     check_choice,
@@ -108,7 +109,11 @@ class TrainCmd:
         observation: main-branch observation (paper Table 2): "image" (default), "image+pointcloud" (the
             step's point cloud as one token per depth view; needs demos collected with --pointcloud),
             "image+video" (pooled vectors of the past --video-frames frames, every --chunk steps back) or
-            "image+pointcloud+video".
+            "image+pointcloud+video"; or "none": no image in the main branch (the cameras still make the
+            retrieval query, so the network sees the scene only through the fragments it retrieves).
+        fragment_tokens: what each retrieved fragment shows besides its actions and proprio: "all" (its
+            instruction and observation vectors; the paper's), "status" (neither: no fragment names its
+            task) or "relative" (its observation vector minus the current one).
         video_frames: past frames of the "video" observation.
         pointcloud_bounds: the workspace box the point-cloud encoder renders, "xmin,ymin,zmin,xmax,ymax,zmax"
             in metres (default: the demos' suite's).
@@ -152,6 +157,7 @@ class TrainCmd:
     method: str | None = None
     instruction: str = "text"
     observation: str = "image"
+    fragment_tokens: str = "all"
     video_frames: int = DEFAULT_VIDEO_FRAMES
     pointcloud_bounds: str | None = None
     val_demos: Path | None = None
@@ -170,6 +176,7 @@ class TrainCmd:
         get_preset(self.preset)
         check_choice("--cross-attention", self.cross_attention, CROSS_ATTENTION_CHOICES)
         check_choice("--status", self.status, STATUS_CHOICES)
+        check_choice("--fragment-tokens", self.fragment_tokens, FRAGMENT_TOKENS_CHOICES)
         check_query_mode(self.query, "--query")
         check_instruction_mode(self.instruction, "--instruction")
         parse_observation(self.observation)
@@ -252,6 +259,7 @@ INIT_FIELDS = (
     "diversity",
     "instruction",
     "observation",
+    "fragment_tokens",
     "video_frames",
     "pointcloud_bounds",
     "d_model",
@@ -313,6 +321,8 @@ def _generator_config(cmd: TrainCmd, features: list, bank: Any | None, cameras: 
         retrieved_layers=cmd.layers,
         post_layers=cmd.layers,
         use_instruction=cmd.instruction_dropout < 1.0,
+        use_observation="image" in observation,
+        fragment_tokens=cmd.fragment_tokens,  # type: ignore[arg-type]
         k=cmd.k if bank is not None else 0,
         fragment_length=bank.fragment_length if bank is not None else DEFAULT_FRAGMENT_LENGTH,
         chunk=cmd.chunk,

@@ -17,6 +17,12 @@ METHODS: dict[str, str] = {
         "the generalist trained with REGENT's interpolation (its output mixed with the nearest retrieved "
         "fragment's actions, the loss on the mix), the N demos in its memory, zero gradient steps"
     ),
+    "gen-blind": (
+        "a generalist that must read its memory: no image or instruction of its own, only its proprio and "
+        "the retrieved fragments' actions and proprio (no fragment names its task); the N demos in its "
+        "memory, zero gradient steps"
+    ),
+    "gen-rel": "gen-blind, each fragment also showing its observation minus the current one",
     "mtbc": "multi-task BC (the generalist's network, retrieval off), zero-shot: it never saw the demos",
     "mtbc-ft": "multi-task BC fine-tuned on the N demos",
     "bc": "per-task BC trained on the N demos (the retrieval-off network of raea reproduce)",
@@ -32,10 +38,16 @@ KIND: dict[str, str] = {
     "gen-anchor": "gen",
     "gen-ft": "gen",
     "gen-interp": "gen-interp",
+    "gen-blind": "gen-blind",
+    "gen-rel": "gen-rel",
     "mtbc": "mtbc",
     "mtbc-ft": "mtbc",
 }
 """Method -> the generalist network it runs (trained once per seed under ``WORK/KIND/seedS``)."""
+
+BLIND: dict[str, Any] = {"observation": "none", "instruction_dropout": 1.0, "fragment_tokens": "status"}
+"""``gen-blind``'s ``raea train`` options on top of the generalist's: the images make only the retrieval
+query, and the network sees its task only through the fragments' status information."""
 
 INTERP = 1.5
 """``gen-interp``'s lambda (BENCHMARKS.md: chosen on the training bank so that a training sample's nearest

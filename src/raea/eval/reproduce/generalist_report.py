@@ -139,7 +139,9 @@ def network_record(out: Path, kind: str, seed: int) -> Path:
 
 def _training(g: Any, out: Path) -> list[str]:
     lines = []
-    for kind in ("gen", "gen-interp", "mtbc"):
+    from raea.eval.reproduce.generalist_presets import KIND
+
+    for kind in dict.fromkeys(KIND.values()):
         for seed in g.preset.train_seeds:
             path = network_record(out, kind, seed)
             if not path.is_file():
