@@ -16,7 +16,7 @@ from raea.errors import UserError
 from raea.policy import batch as K
 from raea.policy.policy import RAEAPolicy
 from raea.policy.scope import TaskScope, anchor_chunk, anchor_weight, check_anchor, distance_scale
-from raea.train.batches import DemoBatchSource
+from raea.train.batches import DemoBatchSource, parse_memory_demos
 from raea.train.commands import run_training
 from raea.train.features import cache_features, demo_normalizer
 
@@ -67,6 +67,42 @@ def test_task_scope_retrieves_only_the_own_tasks_other_episodes(world) -> None:
     _, _, everywhere = _source(world, scope="all")
     _, ids_all = everywhere._epoch_state(0)
     assert (mb.payload(ids_all)["task"] != mb.payload(ids)["task"]).any()  # the scope changed something
+
+
+def test_memory_demos_limits_each_episode_to_a_few_other_demos_of_its_task(world) -> None:
+    feats, mb, one = _source(world, scope="task", memory_demos=(1, 1))
+    drawn: dict[int, set[str]] = {}
+    for epoch in range(6):
+        _, ids = one._epoch_state(epoch)
+        pay = mb.payload(ids)
+        for e, f in enumerate(feats):
+            rows = np.flatnonzero(one.index[:, 0] == e)
+            got = ids[rows] >= 0
+            assert got.any(axis=1).all()
+            episodes = set(pay["episode_id"][rows][got])
+            assert len(episodes) == 1 and f.episode_id not in episodes  # one other demo, never its own
+            assert set(pay["task"][rows][got]) == {f.task}
+            drawn.setdefault(e, set()).update(episodes)
+    assert any(len(v) == 2 for v in drawn.values())  # the memory is redrawn each epoch
+    # a memory as large as the task's other demos is the task scope itself
+    _, _, both = _source(world, scope="task", memory_demos=(2, 5), training=False)
+    _, _, task = _source(world, scope="task", training=False)
+    assert np.array_equal(both._epoch_state(0)[1], task._epoch_state(0)[1])
+    with pytest.raises(UserError, match="retrieval-scope task"):
+        _source(world, scope="all", memory_demos=(1, 2))
+
+
+@pytest.mark.parametrize(
+    ("spec", "want"), [(None, None), ("3", (3, 3)), ("1-5", (1, 5)), (" 2-2 ", (2, 2))]
+)
+def test_parse_memory_demos(spec, want) -> None:
+    assert parse_memory_demos(spec) == want
+
+
+@pytest.mark.parametrize("spec", ["0", "5-1", "1-2-3", "a-b", "", "1-20000", "-1"])
+def test_parse_memory_demos_refuses_bad_ranges(spec) -> None:
+    with pytest.raises(UserError, match="--memory-demos"):
+        parse_memory_demos(spec)
 
 
 def test_instruction_dropout_hides_the_instruction_of_some_training_samples(world) -> None:

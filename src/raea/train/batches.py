@@ -60,6 +60,7 @@ class DemoBatchSource:
         fragment_dropout: float = 0.0,
         scope: str = "all",
         instruction_dropout: float = 0.0,
+        memory_demos: tuple[int, int] | None = None,
     ) -> None:
         if config.retrieval and retriever is None:
             raise UserError(f"config.k={config.k} needs a retriever (a bank); pass k=0 for plain BC")
@@ -70,6 +71,13 @@ class DemoBatchSource:
         if scope not in ("all", "task"):
             raise UserError(f"training retrieval scope must be 'all' or 'task', got {scope!r}")
         self.scope, self.instruction_dropout = scope, instruction_dropout
+        self.memory_demos = check_memory_demos(memory_demos, scope)
+        self._task_keys: dict[str, list[str]] = {}
+        if self.memory_demos is not None and retriever is not None:
+            bank = retriever.bank
+            pairs = set(zip(bank.column("task"), bank.column("episode_key"), strict=True))
+            for task, key in sorted(pairs):
+                self._task_keys.setdefault(str(task), []).append(str(key))
         self.features, self.config, self.normalizer = features, config, normalizer
         self.retriever, self.seed, self.query, self.training = retriever, seed, query, training
         self.fragment_dropout = fragment_dropout
@@ -93,15 +101,26 @@ class DemoBatchSource:
                 rows = np.flatnonzero(self.index[:, 0] == e)
                 t = self.index[rows, 1]
                 obs = f.pooled[t].mean(axis=1)  # (n, 1280)
+                include = Filter(tasks=frozenset({f.task})) if self.scope == "task" else None
+                if self.memory_demos is not None:
+                    include = Filter(tasks=frozenset({f.task}), episode_keys=self._memory(f, rng))
                 _, ids[rows] = self.retriever.retrieve(
                     query_inputs(self.query, f.instr[para[rows]], obs, t == 0),
-                    include=Filter(tasks=frozenset({f.task})) if self.scope == "task" else None,
+                    include=include,
                     exclude=Filter(episode_keys=frozenset({f.key})),
                     training=self.training,
                     rng=rng,
                 )
         self._epoch = (epoch, para, ids)
         return para, ids
+
+    def _memory(self, f: EpisodeFeatures, rng: np.random.Generator) -> frozenset[str]:
+        """This epoch's memory of episode ``f``: the keys of m other episodes of its task."""
+        assert self.memory_demos is not None
+        others = [key for key in self._task_keys.get(f.task, []) if key != f.key]
+        lo, hi = self.memory_demos
+        m = min(len(others), int(rng.integers(lo, hi + 1)))
+        return frozenset(str(k) for k in rng.choice(np.asarray(others, dtype=object), m, replace=False))
 
     def batch(self, step: int, batch_size: int) -> dict[str, Tensor]:
         """The batch of ``step``: samples drawn with a ``(seed, step)`` generator."""
@@ -163,6 +182,45 @@ class DemoBatchSource:
                 self.retriever.bank, ret_ids, self.normalizer.retrieved(), first, anchor
             )
         return collate(samples, c, self.normalizer, retrieved)
+
+
+MAX_MEMORY_DEMOS = 10_000
+"""Bound of ``--memory-demos``."""
+
+
+def parse_memory_demos(spec: str | None, flag: str = "--memory-demos") -> tuple[int, int] | None:
+    """``"1-5"`` -> ``(1, 5)``, ``"3"`` -> ``(3, 3)``, ``None`` -> ``None`` (the whole task in memory).
+
+    Raises:
+        UserError: not ``N`` or ``LO-HI`` with ``1 <= LO <= HI <= 10000``; the message names the value.
+    """
+    if spec is None:
+        return None
+    parts = str(spec).strip().split("-")
+    try:
+        lo, hi = (int(parts[0]), int(parts[-1])) if 1 <= len(parts) <= 2 else (0, -1)
+    except ValueError:
+        lo, hi = 0, -1
+    if not 1 <= lo <= hi <= MAX_MEMORY_DEMOS:
+        raise UserError(
+            f"{flag} must be N or LO-HI demos with 1 <= LO <= HI <= {MAX_MEMORY_DEMOS}, got {spec!r}"
+        )
+    return lo, hi
+
+
+def check_memory_demos(memory: tuple[int, int] | None, scope: str) -> tuple[int, int] | None:
+    """Returns ``memory`` if it is ``None`` or an ordered pair in 1..10000 with scope ``"task"``."""
+    if memory is None:
+        return None
+    lo, hi = memory
+    if not 1 <= lo <= hi <= MAX_MEMORY_DEMOS:
+        raise UserError(f"memory_demos must be 1 <= lo <= hi <= {MAX_MEMORY_DEMOS}, got {memory!r}")
+    if scope != "task":
+        raise UserError(
+            "--memory-demos limits a sample's memory to other demos of its own task: it needs "
+            f"--retrieval-scope task or instruction, got {scope!r}"
+        )
+    return int(lo), int(hi)
 
 
 @torch.no_grad()

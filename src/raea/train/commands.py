@@ -46,7 +46,7 @@ from raea.policy.modeling_raea import RAEAGenerator, param_count
 from raea.policy.persistence import bank_identity, save_generator
 from raea.policy.scope import MAX_ANCHOR, SCOPES, check_anchor
 from raea.run import CONFIG_NAME, STATS_NAME, SUMMARY_NAME, RunConfig, write_run_config
-from raea.train.batches import DemoBatchSource
+from raea.train.batches import DemoBatchSource, parse_memory_demos
 from raea.train.features import TOKEN_MODES, dataset_fingerprint, demo_features, demo_normalizer
 from raea.train.trainer import TrainConfig, Trainer, get_preset
 from raea.train.validate import validate
@@ -89,6 +89,9 @@ class TrainCmd:
         instruction_dropout: probability of hiding the instruction from the main branch of a training
             sample (its vector zeroed; 1 = the network has no instruction input at all), so the task must
             be read from the retrieved demonstrations. The retrieval query keeps the instruction.
+        memory_demos: "N" or "LO-HI": each training episode retrieves, per epoch, from only m other demos
+            of its task, m drawn from LO..HI, as a new task's memory holds a few demos at test time (default:
+            all of them; needs --retrieval-scope task or instruction). Validation uses the same rule.
         tokens: image tokens per camera: "spatial" (the encoder's 16 map tokens, 82 kB a frame to cache)
             or "pooled" (its pooled vector as one token, 16x smaller: for many-task training).
         init: start from the weights of this RAEA run (fine-tuning, or with --steps 0 the same network
@@ -150,6 +153,7 @@ class TrainCmd:
     tasks: str | None = None
     exclude_tasks: str | None = None
     instruction_dropout: float = 0.0
+    memory_demos: str | None = None
     tokens: str = "spatial"
     init: Path | None = None
     anchor: float | None = None
@@ -203,6 +207,7 @@ class TrainCmd:
                 raise UserError(f"{flag} must be in [0, 1], got {p}")
         if self.retrieval_scope is not None:
             check_choice("--retrieval-scope", self.retrieval_scope, SCOPES)
+        parse_memory_demos(self.memory_demos)
         check_choice("--tokens", self.tokens, TOKEN_MODES)
         check_anchor(self.anchor)
         if self.anchor_training is not None and not 0.0 < self.anchor_training <= MAX_ANCHOR:
@@ -561,6 +566,7 @@ def _prepare(cmd: TrainCmd, encoder: Any | None, init: _Init | None = None) -> _
         fragment_dropout=cmd.fragment_dropout,
         scope="all" if cmd.scope == "all" else "task",
         instruction_dropout=cmd.instruction_dropout,
+        memory_demos=parse_memory_demos(cmd.memory_demos),
     )
     run = _run_config(cmd, dataset, cameras, features, bank, encoder, rcfg).with_updates(
         generator=config.to_dict()
@@ -692,6 +698,7 @@ def _validation(cmd: TrainCmd, p: _Prepared, generator: RAEAGenerator) -> dict[s
         train_demos=p.dataset,
         tokens=cmd.tokens,
         scope=cmd.scope,
+        memory_demos=parse_memory_demos(cmd.memory_demos),
         progress=cmd.progress,
     )
     print(

@@ -19,7 +19,7 @@ from raea.datasets import open_dataset
 from raea.errors import UserError
 from raea.policy.configuration_raea import parse_observation
 from raea.run import check_run, read_run_config
-from raea.train.batches import DemoBatchSource, validation_mse
+from raea.train.batches import DemoBatchSource, parse_memory_demos, validation_mse
 from raea.train.features import demo_features
 
 
@@ -53,6 +53,7 @@ def validate(
     train_demos: Any | None = None,
     tokens: str = "spatial",
     scope: str = "all",
+    memory_demos: tuple[int, int] | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Validation metrics of a generator on ``val_demos`` (see the module docstring).
@@ -66,6 +67,8 @@ def validate(
         train_demos: the training dataset, to refuse validation demos that overlap it.
         tokens: the run's image tokens ("spatial" or "pooled"); scope: its retrieval scope (each held-out
             sample retrieves from its own task's other episodes with "task" or "instruction").
+        memory_demos: ``(lo, hi)``: each held-out episode retrieves from only m of its task's demos, m
+            drawn from lo..hi (the same draw for every call with the same ``seed``); ``None``: from all.
         progress: show the feature-caching bar.
 
     Raises:
@@ -94,6 +97,7 @@ def validate(
         query=query,
         training=False,
         scope="all" if scope == "all" else "task",
+        memory_demos=memory_demos,
     )
     return validation_mse(generator, source)
 
@@ -104,10 +108,12 @@ def validate_run(
     cache_dir: Path | None = None,
     progress: bool = True,
     encoder: Any | None = None,
+    memory_demos: str | None = None,
 ) -> dict:
     """Validates a finished ``raea train`` run on ``val_demos``; the run's own demos must not overlap them.
 
     ``encoder`` overrides the run's frozen encoders (tests); its identity must match the saved one.
+    ``memory_demos`` ("N" or "LO-HI") overrides the run's own ``--memory-demos`` rule.
     """
     from raea.encoders import default_cache_dir
     from raea.policy.policy import RAEAPolicy
@@ -135,6 +141,7 @@ def validate_run(
         train_demos=train,
         tokens=str(cfg.get("tokens", "spatial")),
         scope=str(cfg.get("retrieval_scope", "all")),
+        memory_demos=parse_memory_demos(memory_demos or (cfg.get("train") or {}).get("memory_demos")),
         progress=progress,
     )
 
@@ -197,6 +204,8 @@ class ValidateCmd:
             held-out demos' own starts, then unused ones of their collection seed; never evaluation seeds.
             Held-out action error and rollout success can disagree (BENCHMARKS.md); 0 = no rollouts.
         workers: processes for the rollouts.
+        memory_demos: "N" or "LO-HI": each held-out episode retrieves from only m demos of its task, m
+            drawn from LO..HI (default: the run's own --memory-demos rule, else all of them).
         progress: show progress bars.
     """
 
@@ -205,6 +214,7 @@ class ValidateCmd:
     cache_dir: Path | None = None
     rollouts: int = 0
     workers: int = 2
+    memory_demos: str | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -217,13 +227,14 @@ class ValidateCmd:
             raise UserError(f"--rollouts must be in 0..10000, got {self.rollouts}")
         if not 1 <= self.workers <= 64:
             raise UserError(f"--workers must be in 1..64, got {self.workers}")
+        parse_memory_demos(self.memory_demos)
 
 
 def run_validate(cmd: ValidateCmd) -> int:
     """The ``raea validate`` stage: prints the metrics as JSON; returns 0."""
     import json
 
-    out = validate_run(cmd.policy, cmd.demos, cmd.cache_dir, cmd.progress)
+    out = validate_run(cmd.policy, cmd.demos, cmd.cache_dir, cmd.progress, memory_demos=cmd.memory_demos)
     if cmd.rollouts:
         out["val_rollouts"] = validation_rollouts(
             cmd.policy, cmd.demos, cmd.rollouts, cmd.workers, cmd.progress

@@ -12,8 +12,9 @@ then every method rolls out from the same starts:
   similarity); ``gen-anchor``: ``gen`` with REGENT's output anchoring at inference only;
   ``gen-interp``: a generalist trained with that interpolation in its output (the loss on the mix);
   ``gen-blind``: a generalist that must read its memory (no image or instruction of its own; fragments
-  without their instruction and observation vectors), and ``gen-rel``: the same, each fragment showing its
-  observation minus the current one;
+  without their instruction and observation vectors), ``gen-rel``: the same, each fragment showing its
+  observation minus the current one, and ``gen-few``: ``gen-rel`` trained with a memory of 1-5 demos per
+  episode, as small as a new task's (``gen-few-interp``: with the interpolation trained in);
 - ``gen-ft``: the generalist briefly fine-tuned on the N demos;
 - ``mtbc``: multi-task BC, zero-shot (it never saw the demos; evaluated once, N = 0); ``mtbc-ft``:
   fine-tuned on the N demos;
@@ -39,7 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from raea.errors import UserError, suggest
-from raea.eval.reproduce.generalist_presets import BLIND, KIND, METHODS, GeneralistPreset
+from raea.eval.reproduce.generalist_presets import BLIND, FEW, KIND, METHODS, RELATIVE, GeneralistPreset
 from raea.sim.base import SuiteSpec, get_suite
 
 DONE = ".done"
@@ -182,11 +183,9 @@ def train_generalists(g: Generalist, seed: int, report: Path, threads: int | Non
         ("gen", "the generalist", {}),
         ("gen-interp", "the generalist with REGENT's interpolation", {"anchor_training": p.interp}),
         ("gen-blind", "the generalist that must read its memory", BLIND),
-        (
-            "gen-rel",
-            "the same, its fragments' observations relative",
-            {**BLIND, "fragment_tokens": "relative"},
-        ),
+        ("gen-rel", "the same, its fragments' observations relative", RELATIVE),
+        ("gen-few", "the same, trained with a memory of 1-5 demos", FEW),
+        ("gen-few-interp", "the same with REGENT's interpolation", {**FEW, "anchor_training": p.interp}),
         ("mtbc", "multi-task BC", {"k": 0}),
     )
     for kind, name, extra in networks:
@@ -238,7 +237,16 @@ def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
         from raea.baselines.play import build_play
 
         build_play(g.bank(job.demos), demos, job.run, scope="task", seed=job.seed)
-    elif m in ("gen", "gen-instr", "gen-anchor", "gen-interp", "gen-blind", "gen-rel"):
+    elif m in (
+        "gen",
+        "gen-instr",
+        "gen-anchor",
+        "gen-interp",
+        "gen-blind",
+        "gen-rel",
+        "gen-few",
+        "gen-few-interp",
+    ):
         scope = "instruction" if m == "gen-instr" else "task"
         anchor = p.anchor if m == "gen-anchor" else None
         init = g.generalist(KIND[m], job.seed)

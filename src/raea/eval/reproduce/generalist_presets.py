@@ -23,6 +23,11 @@ METHODS: dict[str, str] = {
         "memory, zero gradient steps"
     ),
     "gen-rel": "gen-blind, each fragment also showing its observation minus the current one",
+    "gen-few": (
+        "gen-rel trained as it is tested: each training episode retrieves from only 1-5 other demos of "
+        "its task, not all of them"
+    ),
+    "gen-few-interp": "gen-few with REGENT's interpolation trained in (as gen-interp)",
     "mtbc": "multi-task BC (the generalist's network, retrieval off), zero-shot: it never saw the demos",
     "mtbc-ft": "multi-task BC fine-tuned on the N demos",
     "bc": "per-task BC trained on the N demos (the retrieval-off network of raea reproduce)",
@@ -40,6 +45,8 @@ KIND: dict[str, str] = {
     "gen-interp": "gen-interp",
     "gen-blind": "gen-blind",
     "gen-rel": "gen-rel",
+    "gen-few": "gen-few",
+    "gen-few-interp": "gen-few-interp",
     "mtbc": "mtbc",
     "mtbc-ft": "mtbc",
 }
@@ -52,6 +59,13 @@ query, and the network sees its task only through the fragments' status informat
 INTERP = 1.5
 """``gen-interp``'s lambda (BENCHMARKS.md: chosen on the training bank so that a training sample's nearest
 fragment of another demo gets about half the weight)."""
+
+RELATIVE: dict[str, Any] = {**BLIND, "fragment_tokens": "relative"}
+"""``gen-rel``'s options: ``gen-blind``'s fragments also show their observation minus the current one."""
+
+FEW: dict[str, Any] = {**RELATIVE, "memory_demos": "1-5"}
+"""``gen-few``'s options: ``gen-rel`` trained with a memory as small as a new task's (the N of the
+comparison's paper preset reach 10; 1-5 is the range of the target)."""
 
 
 @dataclass(frozen=True)
