@@ -31,6 +31,8 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         "gen-interp",
         "gen-blind",
         "gen-rel",
+        "gen-few",
+        "gen-few-interp",
         "mtbc",
         "mtbc-ft",
         "bc",
@@ -48,16 +50,27 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         gen["num_demos"] == 2 and gen["memory_tasks"] == ["reach-left"] and gen["retrieval_scope"] == "task"
     )
     cells = list((report / "cells").rglob("*.json"))
-    assert len(cells) == 2 * 11 + 1 + 2  # 11 methods at each N, zero-shot MT-BC once, expert and random
+    assert len(cells) == 2 * 13 + 1 + 2  # 13 methods at each N, zero-shot MT-BC once, expert and random
     interp = json.loads((work / "runs" / "gen-interp" / "reach-left-2-seed0" / "config.json").read_text())
     assert interp["generator"]["anchor_lambda"] > 0 and interp["init"]["path"].endswith("gen-interp/seed0")
-    for kind, tokens in (("gen-blind", "status"), ("gen-rel", "relative")):
+    blind_kinds = (
+        ("gen-blind", "status"),
+        ("gen-rel", "relative"),
+        ("gen-few", "relative"),
+        ("gen-few-interp", "relative"),
+    )
+    for kind, tokens in blind_kinds:
         blind = json.loads((work / "runs" / kind / "reach-left-2-seed0" / "config.json").read_text())
         g = blind["generator"]
         assert g["fragment_tokens"] == tokens and not g["use_observation"] and not g["use_instruction"]
+    for kind in ("gen-few", "gen-few-interp"):  # trained with a memory of 1-5 demos per episode
+        net = json.loads((work / kind / "seed0" / "config.json").read_text())
+        assert net["train"]["memory_demos"] == "1-5"
+        assert (net["generator"]["anchor_lambda"] > 0) == (kind == "gen-few-interp")
     # each network's training summary is kept with the report (the work folder is not)
     assert {p.name for p in (report / "networks").iterdir()} == {
-        f"{kind}__seed-0.json" for kind in ("gen", "gen-interp", "gen-blind", "gen-rel", "mtbc")
+        f"{kind}__seed-0.json"
+        for kind in ("gen", "gen-interp", "gen-blind", "gen-rel", "gen-few", "gen-few-interp", "mtbc")
     }
     precision = [
         r["retrieval_precision"]

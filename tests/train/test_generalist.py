@@ -92,9 +92,7 @@ def test_memory_demos_limits_each_episode_to_a_few_other_demos_of_its_task(world
         _source(world, scope="all", memory_demos=(1, 2))
 
 
-@pytest.mark.parametrize(
-    ("spec", "want"), [(None, None), ("3", (3, 3)), ("1-5", (1, 5)), (" 2-2 ", (2, 2))]
-)
+@pytest.mark.parametrize(("spec", "want"), [(None, None), ("3", (3, 3)), ("1-5", (1, 5)), (" 2-2 ", (2, 2))])
 def test_parse_memory_demos(spec, want) -> None:
     assert parse_memory_demos(spec) == want
 

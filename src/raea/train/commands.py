@@ -46,7 +46,7 @@ from raea.policy.modeling_raea import RAEAGenerator, param_count
 from raea.policy.persistence import bank_identity, save_generator
 from raea.policy.scope import MAX_ANCHOR, SCOPES, check_anchor
 from raea.run import CONFIG_NAME, STATS_NAME, SUMMARY_NAME, RunConfig, write_run_config
-from raea.train.batches import DemoBatchSource, parse_memory_demos
+from raea.train.batches import DemoBatchSource, check_memory_demos, parse_memory_demos
 from raea.train.features import TOKEN_MODES, dataset_fingerprint, demo_features, demo_normalizer
 from raea.train.trainer import TrainConfig, Trainer, get_preset
 from raea.train.validate import validate
@@ -207,7 +207,9 @@ class TrainCmd:
                 raise UserError(f"{flag} must be in [0, 1], got {p}")
         if self.retrieval_scope is not None:
             check_choice("--retrieval-scope", self.retrieval_scope, SCOPES)
-        parse_memory_demos(self.memory_demos)
+        if parse_memory_demos(self.memory_demos) is not None and self.init is None:
+            scope = self.retrieval_scope or "all"  # the check, before any work
+            check_memory_demos((1, 1), "all" if scope == "all" else "task")
         check_choice("--tokens", self.tokens, TOKEN_MODES)
         check_anchor(self.anchor)
         if self.anchor_training is not None and not 0.0 < self.anchor_training <= MAX_ANCHOR:

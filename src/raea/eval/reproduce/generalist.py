@@ -173,8 +173,9 @@ def banks(g: Generalist) -> None:
 
 
 def train_generalists(g: Generalist, seed: int, report: Path, threads: int | None = None) -> None:
-    """The generalist networks of ``seed`` the methods need (resumable, like any ``raea train``); each
-    one's training summary is kept with the report."""
+    """The generalist networks of ``seed`` the methods need (resumable, like any ``raea train``), ``g.workers``
+    at a time (one thread each unless ``threads`` says otherwise, as :func:`make_runs`); each one's training
+    summary is kept with the report."""
     from raea.atomic import write_json_atomic
     from raea.eval.reproduce.generalist_report import network_record
 
@@ -188,14 +189,21 @@ def train_generalists(g: Generalist, seed: int, report: Path, threads: int | Non
         ("gen-few-interp", "the same with REGENT's interpolation", {**FEW, "anchor_training": p.interp}),
         ("mtbc", "multi-task BC", {"k": 0}),
     )
-    for kind, name, extra in networks:
-        if not any(KIND.get(m) == kind for m in p.methods):
-            continue
-        out = g.generalist(kind, seed)
-        if not (out / DONE).exists():
-            _log(f"train {name}, seed {seed} -> {out}")
+    needed = [n for n in networks if any(KIND.get(m) == n[0] for m in p.methods)]
+    pending = [n for n in needed if not (g.generalist(n[0], seed) / DONE).exists()]
+    for kind, name, _ in pending:
+        _log(f"train {name}, seed {seed} -> {g.generalist(kind, seed)}")
+    if g.workers <= 1 or len(pending) <= 1:
+        for kind, _, extra in pending:
             _train_network(g, kind, seed, extra, threads)
-        summary = json.loads((out / "train_summary.json").read_text())
+    else:
+        from raea.eval.reproduce.stages import in_pool
+
+        in_pool(
+            _train_network, [(g, kind, seed, extra, threads or 1) for kind, _, extra in pending], g.workers
+        )
+    for kind, _, _ in needed:
+        summary = json.loads((g.generalist(kind, seed) / "train_summary.json").read_text())
         write_json_atomic(network_record(report, kind, seed), summary)
 
 

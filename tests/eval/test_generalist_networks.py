@@ -1,0 +1,43 @@
+"""The generalist comparison trains its networks ``--workers`` at a time and skips the finished ones."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+from raea.eval.reproduce import generalist as G
+from raea.eval.reproduce import stages
+from raea.eval.reproduce.generalist_presets import PRESETS
+
+
+def _fake_train(g, kind, seed, extra, threads) -> None:
+    out = g.generalist(kind, seed)
+    out.mkdir(parents=True)
+    (out / "train_summary.json").write_text(json.dumps({"kind": kind, "threads": threads, **extra}))
+    (out / G.DONE).write_text("now")
+
+
+def test_pending_networks_train_in_a_pool_and_finished_ones_are_kept(tmp_path, monkeypatch) -> None:
+    preset = replace(PRESETS["smoke"], methods=("gen-few", "gen-rel", "mtbc", "bc"))
+    g = G.Generalist("metaworld", preset, tmp_path / "work", workers=2)
+    _fake_train(g, "gen-rel", 0, {}, None)  # finished before: not trained again
+    pooled: list[tuple] = []
+
+    def in_pool(fn, calls, workers) -> None:
+        assert fn is G._train_network and workers == 2
+        pooled.extend(calls)
+        for args in calls:
+            _fake_train(*args)
+
+    monkeypatch.setattr(stages, "in_pool", in_pool)
+    G.train_generalists(g, 0, tmp_path / "report")
+    assert sorted((c[1], c[4]) for c in pooled) == [("gen-few", 1), ("mtbc", 1)]  # one thread each
+    few = next(c[3] for c in pooled if c[1] == "gen-few")
+    assert few["memory_demos"] == "1-5" and few["fragment_tokens"] == "relative"
+    records = {p.name for p in (tmp_path / "report" / "networks").iterdir()}
+    assert records == {"gen-few__seed-0.json", "gen-rel__seed-0.json", "mtbc__seed-0.json"}
+    # one network left: trained in this process, with the given threads
+    monkeypatch.setattr(G, "_train_network", _fake_train)
+    g1 = replace(g, preset=replace(preset, methods=("gen-blind",)))
+    G.train_generalists(g1, 0, tmp_path / "report", threads=2)
+    assert json.loads((g.generalist("gen-blind", 0) / "train_summary.json").read_text())["threads"] == 2
