@@ -516,6 +516,20 @@ def _copy(kind: Kind, clean: Clean, tmp: Path) -> Path:
     return dst
 
 
+def _read_offset(path: Path) -> int:
+    """The middle byte of the largest column chunk readers load (not a ``stats/...`` column, which no
+    reader reads and no checksum covers): the file's middle byte moves with the content's sizes."""
+    import pyarrow.parquet as pq
+
+    meta = pq.ParquetFile(path).metadata.row_group(0)
+    chunks = [meta.column(j) for j in range(meta.num_columns)]
+    chunk = max(
+        (c for c in chunks if not c.path_in_schema.startswith("stats")), key=lambda c: c.total_compressed_size
+    )
+    start = min(o for o in (chunk.dictionary_page_offset, chunk.data_page_offset) if o is not None)
+    return int(start + chunk.total_compressed_size // 2)
+
+
 def corrupt(kind: Kind, how: str, root: Path) -> Path:
     """Applies corruption ``how`` (``truncate``, ``random``, ``flip``, ``edit`` or ``edit-<extra>``)."""
     path = kind.path(root)
@@ -524,7 +538,7 @@ def corrupt(kind: Kind, how: str, root: Path) -> Path:
     elif how == "random":
         random_bytes(path, seed=len(kind.name))
     elif how == "flip":
-        flip_byte(path)
+        flip_byte(path, _read_offset(path) if kind.name == "ds meta/episodes parquet" else None)
     elif how == "edit":
         kind.edit(path)
     else:
