@@ -129,6 +129,12 @@ CASES = [
     (["train", "--demos", "{ds}", "--out", "{root}/r", "--query", "txt"], "'txt'"),
     (["train", "--demos", "{ds}", "--out", "{root}/r", "--cameras", ","], "--cameras"),
     (["train", "--demos", "{ds}", "--out", "{root}/r", "--k", "0", "--cameras", "nope"], "nope"),
+    (["train", "--demos", "{ds}", "--out", "{root}/r", "--k", "0", "--cameras", "state"], "['state']"),
+    (
+        ["bank", "build", "--source", "{ds}", "--out", "{root}/b", "--cameras", "c,state"],
+        "cannot be combined",
+    ),
+    (["bank", "build", "--source", "{ds}", "--out", "{root}/b", "--cameras", "state"], "environment_state"),
     (["train", "--demos", "{ds}", "--out", "{root}/r", "--pointcloud-bounds", "1,2"], "--pointcloud-bounds"),
     (["train", "--demos", "{ds}", "--out", "{root}/r", "--retrieval-scope", "tsk"], "'tsk'"),
     (

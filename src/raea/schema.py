@@ -16,10 +16,23 @@ from raea.errors import UserError
 
 MAX_DIM = 9
 """Action and proprio vectors are padded to this many dims (paper §3.3: "capped at nine")."""
+STATE_VIEW = "state"
+"""A pseudo-camera whose frames are the simulator's environment state vector
+(``observation.environment_state``; 39-d in Meta-World): ``--cameras state`` trains, banks and runs a
+policy on the state in place of images, as REGENT does. Encoded by :class:`raea.encoders.StateEncoder`."""
 
 
 class SchemaError(UserError):
     """A value does not fit the schema; the message names the field and the value."""
+
+
+def check_views(views: Sequence[str]) -> None:
+    """Refuses :data:`STATE_VIEW` beside cameras: a policy or bank sees the state or images, not both
+    (their encoders differ in size and space)."""
+    if STATE_VIEW in views and len(views) > 1:
+        raise SchemaError(
+            f"cameras {','.join(views)}: {STATE_VIEW!r} (the environment state) cannot be combined with cameras"
+        )
 
 
 @dataclass(frozen=True)
@@ -188,6 +201,24 @@ class Episode:
     def cameras(self) -> list[str]:
         return list(self.images)
 
+    def view(self, name: str) -> np.ndarray:
+        """The frames of camera ``name``, or for :data:`STATE_VIEW` the ``(T, n)`` environment state.
+
+        Raises:
+            SchemaError: the episode has no such camera, or no stored environment state.
+        """
+        if name == STATE_VIEW:
+            state = self.extra.get("environment_state")
+            if state is None:
+                raise SchemaError(
+                    f"episode {self.episode_id!r} has no environment state (observation.environment_state), "
+                    f"so no {STATE_VIEW!r} view"
+                )
+            return np.asarray(state, np.float32)
+        if name not in self.images:
+            raise SchemaError(f"episode {self.episode_id!r} has no camera {name!r}; it has {self.cameras}")
+        return self.images[name]
+
     def validate(self) -> None:
         """Raises :class:`SchemaError` naming the field when shapes or dtypes disagree."""
         eid = f"episode {self.episode_id!r}"
@@ -270,11 +301,12 @@ def make_fragments(
     if length < 1 or stride < 1:
         raise SchemaError(f"fragment length and stride must be >= 1, got length={length}, stride={stride}")
     cams = list(cameras) if cameras is not None else episode.cameras
-    unknown = [c for c in cams if c not in episode.images]
+    unknown = [c for c in cams if c not in episode.images and c != STATE_VIEW]
     if unknown:
         raise SchemaError(
             f"episode {episode.episode_id!r} has no camera(s) {unknown}; it has {episode.cameras}"
         )
+    views = {c: episode.view(c) for c in cams}
     acts, amask = episode.embodiment.pad_action(episode.actions)
     prop, pmask = episode.embodiment.pad_proprio(episode.proprio)
     T = episode.length
@@ -298,7 +330,7 @@ def make_fragments(
                 start=start,
                 length=valid,
                 instruction=episode.instructions[k],
-                keyframe={c: episode.images[c][start] for c in cams},
+                keyframe={c: v[start] for c, v in views.items()},
                 actions=a,
                 action_mask=amask.copy(),
                 proprio=p,

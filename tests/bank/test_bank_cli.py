@@ -51,7 +51,9 @@ def datasets(tmp_path_factory) -> tuple[Path, Path]:
 
 @pytest.fixture
 def fake_loader(monkeypatch):
-    monkeypatch.setattr(bank_commands, "_encoders", lambda identity, dim=0, seed=0: fake_encoder())
+    monkeypatch.setattr(
+        bank_commands, "_encoders", lambda identity, dim=0, seed=0, state_dim=None: fake_encoder()
+    )
 
 
 def test_build_two_sources_info_verify_query(datasets, tmp_path, fake_loader, capsys):

@@ -38,6 +38,10 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         "bc",
         "raea",
         "play",
+        "gen-rel-state",
+        "gen-state",
+        "bc-state",
+        "play-state",
     )
     for method in methods:
         assert f"| {method} |" in text, method
@@ -50,7 +54,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         gen["num_demos"] == 2 and gen["memory_tasks"] == ["reach-left"] and gen["retrieval_scope"] == "task"
     )
     cells = list((report / "cells").rglob("*.json"))
-    assert len(cells) == 2 * 13 + 1 + 2  # 13 methods at each N, zero-shot MT-BC once, expert and random
+    assert len(cells) == 2 * 17 + 1 + 2  # 17 methods at each N, zero-shot MT-BC once, expert and random
     interp = json.loads((work / "runs" / "gen-interp" / "reach-left-2-seed0" / "config.json").read_text())
     assert interp["generator"]["anchor_lambda"] > 0 and interp["init"]["path"].endswith("gen-interp/seed0")
     blind_kinds = (
@@ -70,8 +74,30 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     # each network's training summary is kept with the report (the work folder is not)
     assert {p.name for p in (report / "networks").iterdir()} == {
         f"{kind}__seed-0.json"
-        for kind in ("gen", "gen-interp", "gen-blind", "gen-rel", "gen-few", "gen-few-interp", "mtbc")
+        for kind in (
+            "gen",
+            "gen-interp",
+            "gen-blind",
+            "gen-rel",
+            "gen-few",
+            "gen-few-interp",
+            "mtbc",
+            "gen-rel-state",
+            "gen-state",
+        )
     }
+    # the -state methods see the simulator state, not the cameras, and retrieve from a bank of it
+    state_bank = json.loads((work / "banks" / "train-state+heldout-2" / "manifest.json").read_text())
+    assert state_bank["cameras"] == ["state"] and "state" in state_bank["encoder"]["encoders"]
+    for method in ("gen-rel-state", "gen-state", "bc-state", "play-state"):
+        run = json.loads((work / "runs" / method / "reach-left-2-seed0" / "config.json").read_text())
+        assert run["cameras"] == ["state"], method
+        assert (run.get("bank_path") or "").endswith("train-state+heldout-2") == (method != "bc-state")
+    sees = json.loads((work / "runs" / "gen-state" / "reach-left-2-seed0" / "config.json").read_text())[
+        "generator"
+    ]
+    assert sees["use_observation"] and not sees["use_instruction"] and sees["fragment_tokens"] == "relative"
+    assert "gen-rel-state vs bc-state" in text.replace("`", "")
     precision = [
         r["retrieval_precision"]
         for p in cells

@@ -24,8 +24,9 @@ from tqdm import tqdm
 from raea.bank import index as vindex
 from raea.bank.manifest import MANIFEST, BankError, read_manifest
 from raea.bank.writer import BankWriter, EpisodeInfo, modality_encoder
-from raea.datasets import EpisodeSource
-from raea.schema import Episode, Fragment, make_fragments
+from raea.datasets import EpisodeSource, dataset_views
+from raea.encoders.fusion import observation_modality
+from raea.schema import STATE_VIEW, Episode, Fragment, make_fragments
 
 DEFAULT_FRAGMENT_LENGTH = 16
 DEFAULT_STRIDE = 8
@@ -73,7 +74,8 @@ def encode_fragments(
     ``obs_vec`` is the mean of the per-camera pooled image vectors of each keyframe; ``memory`` is the fused
     text+image vector. Identical instructions are encoded once.
     """
-    text, image = modality_encoder(encoder, "text"), modality_encoder(encoder, "image")
+    observation = observation_modality(encoder)
+    text, image = modality_encoder(encoder, "text"), modality_encoder(encoder, observation)
     uniq, inverse = np.unique(
         np.asarray([f.instruction for f in fragments], dtype=object), return_inverse=True
     )
@@ -84,10 +86,12 @@ def encode_fragments(
     obs = np.zeros((len(fragments), image.dim), np.float32)
     for cam in cameras:
         for lo in range(0, len(fragments), batch_size):
-            frames = np.stack([f.keyframe[cam] for f in fragments[lo : lo + batch_size]])
+            frames = np.stack([f.keyframe[cam] for f in fragments[lo : lo + batch_size]])  # or states
             obs[lo : lo + batch_size] += np.asarray(image.encode(frames), np.float32)
     obs /= len(cameras)
-    memory = encoder.fuse({"text": encoder.project("text", instr), "image": encoder.project("image", obs)})
+    memory = encoder.fuse(
+        {"text": encoder.project("text", instr), observation: encoder.project(observation, obs)}
+    )
     return instr, obs, np.asarray(memory, np.float32)
 
 
@@ -116,7 +120,7 @@ class _Pending:
         self.episodes.append(EpisodeInfo(ep.source, ep.episode_id, key, ep.embodiment))
         shapes = self.writer.manifest.setdefault("image_shapes", {})
         for cam in self.cameras:
-            shapes.setdefault(cam, list(ep.images[cam].shape[1:3]))
+            shapes.setdefault(cam, list(ep.view(cam).shape[1:3]))  # the state view: []
         if len(self.raw) >= cfg.batch_size:
             self.encode()
         if len(self.done) + len(self.raw) >= cfg.commit_every:
@@ -170,6 +174,8 @@ def source_cameras(manifest: dict, name: str, ds: EpisodeSource, explicit: bool 
     robot = ds.embodiment.name
     recorded = manifest.setdefault("embodiment_cameras", {})
     want = recorded.get(robot) or list(manifest["cameras"])
+    if want == [STATE_VIEW]:  # a bank of the state view: every source must store the environment state
+        own = [v for v in dataset_views(ds) if v == STATE_VIEW]
     missing = [c for c in want if c not in own]
     if missing and (robot in recorded or explicit or not own):
         whose = f"the bank's robot {robot!r}" if robot in recorded else "the bank"

@@ -24,6 +24,7 @@ from raea.bank.manifest import BankError, read_manifest
 from raea.bank.retriever import MAX_K, Retriever, RetrieverConfig
 from raea.bank.store import MemoryBank
 from raea.bank.verify import verify_bank
+from raea.schema import STATE_VIEW, check_views
 
 
 def _folder(flag: str, path: Path) -> None:
@@ -79,6 +80,7 @@ class BuildCmd:
                 raise BankError(f"{name} must be in {low}..{high}, got {value}")
         if self.cameras is not None and not _cameras(self.cameras):
             raise BankError(f"--cameras names no camera: {self.cameras!r}")
+        check_views(_cameras(self.cameras) or ())
         IndexConfig(kind=self.index_kind)
 
 
@@ -167,7 +169,7 @@ class QueryCmd:
 
 def run_build(cmd: BuildCmd) -> int:
     """The ``raea bank build`` stage: builds, resumes or appends to the bank; prints its counts."""
-    from raea.datasets import open_dataset
+    from raea.datasets import environment_state_dim, open_dataset
 
     datasets = [(str(p.resolve()), open_dataset(p)) for p in cmd.source]
     fps: dict[str, dict] = {}
@@ -175,7 +177,8 @@ def run_build(cmd: BuildCmd) -> int:
         fps.setdefault(ds.source, {})[name] = _fingerprint(Path(name))
     existing = (cmd.out / "manifest.json").is_file()
     # an interrupted build (incomplete: MemoryBank.open refuses it) resumes with the encoders it started with
-    encoder = _encoders(read_manifest(cmd.out)["encoder"] if existing else None, cmd.dim, cmd.seed)
+    state_dim = environment_state_dim(datasets[0][1]) if _cameras(cmd.cameras) == (STATE_VIEW,) else None
+    encoder = _encoders(read_manifest(cmd.out)["encoder"] if existing else None, cmd.dim, cmd.seed, state_dim)
     cfg = BuildConfig(
         fragment_length=cmd.fragment_length,
         stride=cmd.stride,
@@ -218,11 +221,16 @@ def run_add(cmd: AddCmd) -> int:
     return 0
 
 
-def _encoders(identity: dict | None, dim: int = 512, seed: int = 0) -> Any:
-    """The encoders of a bank's identity, or new ones of ``dim`` and projection ``seed``."""
+def _encoders(identity: dict | None, dim: int = 512, seed: int = 0, state_dim: int | None = None) -> Any:
+    """The encoders of a bank's identity, or new ones of ``dim`` and projection ``seed`` (with a state
+    encoder of ``state_dim`` in place of the image encoder, for a bank of the state view)."""
     from raea.encoders import encoders_for, load_encoders
 
-    return encoders_for(identity) if identity else load_encoders(("text", "image"), dim=dim, seed=seed)
+    if identity:
+        return encoders_for(identity)
+    if state_dim is not None:
+        return load_encoders(("text", "state"), dim=dim, seed=seed, state_dim=state_dim)
+    return load_encoders(("text", "image"), dim=dim, seed=seed)
 
 
 def _fingerprint(root: Path) -> str:
@@ -297,6 +305,10 @@ def _query_features(cmd: QueryCmd, encoder: Any, bank: MemoryBank) -> dict[str, 
         vec = text.encode([transcript])  # the audio encoder's own path: whisper, then the text encoder
         feats["instr_vec"] = vec if "instr_vec" not in feats else feats["instr_vec"] + vec
     if cmd.image is not None:
+        if "image" not in encoder.encoders:
+            raise BankError(
+                f"--image: the bank {str(cmd.bank)!r} encodes the {STATE_VIEW!r} view, not images; query it with --text"
+            )
         feats["obs_vec"] = encoder.encoders["image"].encode(_read_image(cmd.image, bank)[None])
     return feats
 

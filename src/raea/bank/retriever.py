@@ -33,6 +33,7 @@ from raea.bank.filters import Filter
 from raea.bank.index import EMPTY_SCORE
 from raea.bank.manifest import BankError
 from raea.bank.store import MemoryBank
+from raea.encoders.fusion import observation_modality
 
 QUERY_KEYS = ("instr_vec", "obs_vec")
 MAX_K = 1024
@@ -151,13 +152,15 @@ class Retriever:
 
         Args:
             instr_vec: ``(B, 384)`` text-encoder vectors of the instruction (an all-zero row = absent).
-            obs_vec: ``(B, 1280)`` image-encoder pooled vectors (mean over cameras; all-zero row = absent).
+            obs_vec: ``(B, 1280)`` image-encoder pooled vectors (mean over cameras; all-zero row = absent),
+                or ``(B, 512)`` state vectors for a bank of the state view.
         """
         parts: dict[str, np.ndarray] = {}
         if instr_vec is not None:
             parts["text"] = self.encoder.project("text", np.asarray(instr_vec, np.float32))
         if obs_vec is not None:
-            parts["image"] = self.encoder.project("image", np.asarray(obs_vec, np.float32))
+            modality = observation_modality(self.encoder)
+            parts[modality] = self.encoder.project(modality, np.asarray(obs_vec, np.float32))
         if not parts:
             raise ValueError("query_vectors needs instr_vec, obs_vec or both; got neither")
         rows = {k: v.shape[0] for k, v in parts.items()}

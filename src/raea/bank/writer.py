@@ -37,6 +37,7 @@ from raea.bank.manifest import (
     write_manifest,
 )
 from raea.bank.segments import fragments_table, read_segment, write_segment
+from raea.encoders.fusion import observation_modality
 from raea.integrity import Stamps, sha256_file
 from raea.schema import EmbodimentSpec, Fragment
 
@@ -113,11 +114,11 @@ class BankWriter:
                 encoder=identity,
                 dim=int(encoder.dim),
                 instr_dim=int(modality_encoder(encoder, "text").dim),
-                obs_dim=int(modality_encoder(encoder, "image").dim),
+                obs_dim=int(modality_encoder(encoder, observation_modality(encoder)).dim),
                 fragment_length=config.fragment_length,
                 stride=config.stride,
                 cameras=cameras,
-                modalities=["text", "image"],
+                modalities=["text", observation_modality(encoder)],
             )
             vectors_create(self.root / VECTORS, int(encoder.dim))
             write_manifest(self.root, self.manifest)

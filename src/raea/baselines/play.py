@@ -19,6 +19,7 @@ import numpy as np
 
 from raea.errors import UserError
 from raea.run import RunConfig, RunError, write_run_config
+from raea.schema import STATE_VIEW
 
 POLICY_TYPE = "play"
 
@@ -41,7 +42,7 @@ def build_play(
         UserError: the bank or the demos cannot be opened, or holds none of the demos' tasks.
     """
     from raea.bank import MemoryBank
-    from raea.datasets import open_dataset
+    from raea.datasets import environment_state_dim, open_dataset
     from raea.policy.persistence import bank_identity
     from raea.policy.scope import check_scope
     from raea.sim.base import suite_names
@@ -64,7 +65,12 @@ def build_play(
             f"the bank {str(bank)!r} holds no fragment of the demos' task(s) {missing}; bank add them"
         )
     cameras = list(memory.manifest["cameras"])
-    shape = dataset.features.get(f"observation.images.{cameras[0]}", {}).get("shape")
+    shape: Any = None
+    if cameras == [STATE_VIEW]:  # the state view renders nothing: the default size stands
+        environment_state_dim(dataset)  # the demos must hold the state the bank encodes
+        shape = [RunConfig.image_size] * 2
+    else:
+        shape = dataset.features.get(f"observation.images.{cameras[0]}", {}).get("shape")
     if not shape:
         raise UserError(f"--demos {str(demos)!r} have no camera {cameras[0]!r}, which the bank encodes")
     run = RunConfig(
@@ -85,7 +91,7 @@ def build_play(
             "retrieval_scope": scope,
             "memory_tasks": tasks,
             "n_action_steps": n_action_steps,
-            "image_hw": [int(shape[0]), int(shape[1])],
+            "image_hw": None if cameras == [STATE_VIEW] else [int(shape[0]), int(shape[1])],
         },
     )
     write_run_config(out, run)
@@ -134,16 +140,9 @@ class RetrievePlayPolicy:
         return self._queue.pop(0)
 
     def _play(self, observation: Mapping[str, Any]) -> list[np.ndarray]:
-        from raea.policy.batch import resize_image
+        from raea.policy.batch import encode_observation
 
-        images = observation.get("images") or {}
-        missing = [c for c in self.cameras if c not in images]
-        if missing:
-            raise UserError(f"observation lacks camera(s) {missing}; it has {sorted(images)}")
-        frames = [np.asarray(images[c], np.uint8) for c in self.cameras]
-        if self.image_hw is not None:
-            frames = [resize_image(f, self.image_hw) for f in frames]
-        pooled = np.asarray(self.encoder.encoders["image"].encode(np.stack(frames)), np.float32)
+        pooled, _ = encode_observation(self.encoder, self.cameras, observation, self.image_hw)
         include = self.scope.include(observation, str(observation.get("instruction") or ""))
         _, ids = self.retriever.retrieve({"obs_vec": pooled.mean(axis=0)[None]}, include=include)
         if ids[0, 0] < 0:

@@ -68,8 +68,35 @@ class EpisodeSource(Protocol):
         ...
 
     def load_episode(self, i: int, cameras: Sequence[str] | None = None, images: bool = True) -> Episode:
-        """Episode ``i`` with the frames of ``cameras`` (default: all; none when ``images`` is False)."""
+        """Episode ``i`` with the frames of ``cameras`` (default: all; none when ``images`` is False);
+        :data:`raea.schema.STATE_VIEW` among them asks for the environment state (``Episode.view``)."""
         ...
+
+
+def dataset_views(ds: EpisodeSource) -> list[str]:
+    """What a policy or bank can see of ``ds``: its cameras, and :data:`raea.schema.STATE_VIEW` when it
+    stores the environment state."""
+    from raea.datasets.format import ENV_STATE
+    from raea.schema import STATE_VIEW
+
+    return list(ds.cameras) + ([STATE_VIEW] if ENV_STATE in getattr(ds, "features", {}) else [])
+
+
+def environment_state_dim(ds: EpisodeSource) -> int:
+    """The size of ``ds``'s environment state vector (the state view's).
+
+    Raises:
+        DatasetError: the dataset stores no environment state.
+    """
+    from raea.datasets.format import ENV_STATE
+    from raea.schema import STATE_VIEW
+
+    feature = ds.features.get(ENV_STATE)
+    if feature is None:
+        raise DatasetError(
+            f"{ds.root}: has no {ENV_STATE}, so no {STATE_VIEW!r} view; its cameras are {list(ds.cameras)}"
+        )
+    return int(feature["shape"][0])
 
 
 FORMATS: dict[str, tuple[Callable[[Path], bool], Callable[..., EpisodeSource]]] = {
@@ -100,4 +127,13 @@ def open_dataset(path: str | Path, **kwargs: Any) -> EpisodeSource:
     )
 
 
-__all__ = ["FORMATS", "DatasetError", "EpisodeSource", "LeRobotDataset", "LeRobotWriter", "open_dataset"]
+__all__ = [
+    "FORMATS",
+    "DatasetError",
+    "EpisodeSource",
+    "LeRobotDataset",
+    "LeRobotWriter",
+    "dataset_views",
+    "environment_state_dim",
+    "open_dataset",
+]

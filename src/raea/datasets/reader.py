@@ -25,7 +25,7 @@ from raea.datasets.audio import read_wav
 from raea.datasets.checksums import check_files, check_meta, episode_key
 from raea.datasets.format import DatasetError
 from raea.datasets.video import decode_video
-from raea.schema import EmbodimentSpec, Episode, SchemaError
+from raea.schema import STATE_VIEW, EmbodimentSpec, Episode, SchemaError
 
 
 def is_lerobot(root: Path) -> bool:
@@ -215,6 +215,12 @@ class LeRobotDataset:
         meta = self.episode_meta(i)
         i = meta["episode_index"]
         cams = list(cameras) if cameras is not None else list(self.cameras)
+        if STATE_VIEW in cams:  # the environment state, loaded below with every episode that stores it
+            if fmt.ENV_STATE not in self.features:
+                raise DatasetError(
+                    f"{self.root}: has no {fmt.ENV_STATE}, so no {STATE_VIEW!r} view; its cameras are {self.cameras}"
+                )
+            cams.remove(STATE_VIEW)
         for c in cams:
             if c not in self._camera_keys:
                 raise DatasetError(

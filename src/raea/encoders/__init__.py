@@ -17,10 +17,12 @@ from raea.encoders.fusion import (
     encoders_for,
     identity_digest,
     load_encoders,
+    observation_modality,
     projection_matrix,
 )
 from raea.encoders.image import ImageConfig, ImageEncoder
 from raea.encoders.pointcloud import PointCloudConfig, PointCloudEncoder
+from raea.encoders.state import StateEncoder
 from raea.encoders.text import TextConfig, TextEncoder
 from raea.encoders.video import VideoConfig, VideoEncoder
 from raea.integrity import default_cache_dir
@@ -34,6 +36,7 @@ __all__ = [
     "ImageConfig",
     "ImageEncoder",
     "MultiModalEncoder",
+    "StateEncoder",
     "PointCloudConfig",
     "PointCloudEncoder",
     "TextConfig",
@@ -45,5 +48,6 @@ __all__ = [
     "identity_digest",
     "l2_normalize",
     "load_encoders",
+    "observation_modality",
     "projection_matrix",
 ]

@@ -17,7 +17,7 @@ import numpy as np
 
 from raea.errors import UserError, suggest
 
-MODALITIES: tuple[str, ...] = ("text", "audio", "image", "video", "pointcloud")
+MODALITIES: tuple[str, ...] = ("text", "audio", "image", "video", "pointcloud", "state")
 """Every modality an encoder can serve."""
 
 TORCH_THREADS = 2

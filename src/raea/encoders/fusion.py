@@ -37,6 +37,7 @@ DEFAULT_SPACE: dict[str, str] = {
     "image": "image",
     "video": "image",
     "pointcloud": "pointcloud",
+    "state": "state",
 }
 """Which projection each modality uses unless its encoder names a ``space``."""
 CHECKSUM_DECIMALS = 5
@@ -195,6 +196,7 @@ def load_encoders(
     seed: int = 0,
     cache_dir: Path | None = None,
     pointcloud_bounds: Any = None,
+    state_dim: int | None = None,
 ) -> MultiModalEncoder:
     """Builds the default frozen encoders for ``modalities`` and their fusion.
 
@@ -202,16 +204,20 @@ def load_encoders(
     encoder, video and point clouds reuse the image encoder. Models load lazily on first use.
 
     Args:
-        modalities: any of ``"text"``, ``"audio"``, ``"image"``, ``"video"``, ``"pointcloud"``.
+        modalities: any of ``"text"``, ``"audio"``, ``"image"``, ``"video"``, ``"pointcloud"``,
+            ``"state"``.
         dim: the fused vector size.
         seed: seeds the projections.
         cache_dir: where the ONNX exports are cached (default ``$RAEA_CACHE`` or ``~/.cache/raea``).
         pointcloud_bounds: the workspace box of the ``"pointcloud"`` encoder (a suite's
             ``pointcloud_bounds``); required with that modality.
+        state_dim: the state vector's size for the ``"state"`` encoder
+            (:class:`raea.encoders.state.StateEncoder`); required with that modality.
     """
     from raea.encoders.audio import AudioEncoder
     from raea.encoders.image import ImageConfig, ImageEncoder
     from raea.encoders.pointcloud import PointCloudConfig, PointCloudEncoder
+    from raea.encoders.state import StateEncoder
     from raea.encoders.text import TextEncoder
     from raea.encoders.video import VideoEncoder
 
@@ -220,6 +226,8 @@ def load_encoders(
         raise EncoderError("load_encoders needs at least one modality")
     if "pointcloud" in wanted and pointcloud_bounds is None:
         raise EncoderError("the pointcloud encoder needs pointcloud_bounds (the suite's workspace box)")
+    if "state" in wanted and state_dim is None:
+        raise EncoderError("the state encoder needs state_dim (the size of the environment state vector)")
     needs_text = {"text", "audio"} & set(wanted)
     needs_image = {"image", "video", "pointcloud"} & set(wanted)
     text = TextEncoder() if needs_text else None
@@ -230,24 +238,45 @@ def load_encoders(
         "image": lambda: image,
         "video": lambda: VideoEncoder(image),  # type: ignore[arg-type]
         "pointcloud": lambda: PointCloudEncoder(image, PointCloudConfig(pointcloud_bounds)),  # type: ignore[arg-type]
+        "state": lambda: StateEncoder(int(state_dim)),  # type: ignore[arg-type]
     }
     return MultiModalEncoder({m: makers[m]() for m in dict.fromkeys(wanted)}, dim=dim, seed=seed)
 
 
-def encoders_for(identity: Mapping[str, Any] | None) -> MultiModalEncoder:
-    """The default text and image encoders with the fusion of ``identity`` (a bank's or a run's encoder
-    identity: its ``dim`` and projection ``seed``); the defaults (512, 0) for ``None``.
+def observation_modality(encoder: Any) -> str:
+    """The modality that encodes an observation for ``encoder``: ``"state"`` when it holds a state encoder
+    (a run or bank of the ``"state"`` view, :data:`raea.schema.STATE_VIEW`), else ``"image"``."""
+    return "state" if "state" in (getattr(encoder, "encoders", None) or {}) else "image"
+
+
+def encoders_for(identity: Mapping[str, Any] | None, state_dim: int | None = None) -> MultiModalEncoder:
+    """The default text and observation encoders with the fusion of ``identity`` (a bank's or a run's
+    encoder identity: its ``dim``, projection ``seed`` and, for the ``"state"`` view, its state encoder);
+    the defaults (512, 0) for ``None``, with a state encoder of ``state_dim`` if it is given.
 
     Raises:
         EncoderError: the encoders on this machine do not give that identity (other weights or versions).
     """
     if not identity:
+        if state_dim is not None:
+            return load_encoders(("text", "state"), state_dim=state_dim)
         return load_encoders(("text", "image"))
     try:
         dim, seed = int(identity["dim"]), int(identity["seed"])
+        state = (identity.get("encoders") or {}).get("state")
+        if state is not None:
+            from raea.encoders.state import StateEncoder
+            from raea.encoders.text import TextEncoder
+
+            encoder = MultiModalEncoder(
+                {"text": TextEncoder(), "state": StateEncoder.from_identity(state["identity"])},
+                dim=dim,
+                seed=seed,
+            )
+        else:
+            encoder = load_encoders(("text", "image"), dim=dim, seed=seed)
     except (KeyError, TypeError, ValueError) as e:
         raise EncoderError(f"malformed encoder identity {dict(identity)!r}: {e}") from e
-    encoder = load_encoders(("text", "image"), dim=dim, seed=seed)
     mine = json.loads(json.dumps(encoder.identity(), sort_keys=True))
     if mine != json.loads(json.dumps(dict(identity), sort_keys=True)):
         raise EncoderError(

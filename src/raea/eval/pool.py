@@ -25,6 +25,7 @@ from tqdm import tqdm
 from raea.eval.cells import CellKey, RolloutRecord
 from raea.eval.video import tile_cameras, write_mp4
 from raea.run import Policy, load_policy, needs_observation
+from raea.schema import STATE_VIEW
 from raea.sim.base import SuiteSpec, get_suite
 
 RENDER_MODES = ("lazy", "every")
@@ -184,13 +185,10 @@ class _Worker:
     def run(self, job: RolloutJob) -> RolloutRecord:
         spec = get_suite(job.suite)
         record = job.video_path is not None
-        cams = job.cameras or (
-            spec.default_cameras[:1] if record else ()
-        )  # a policy that sees none: film one
+        seen = tuple(c for c in job.cameras if c != STATE_VIEW)  # the state view renders nothing
+        cams = seen or (spec.default_cameras[:1] if record else ())  # a policy that sees none: film one
         policy = self.policy(job.run_dir)
-        env = self.env(
-            spec, job.cell.task, cams, job.image_size, job.pointcloud_points if job.cameras else None
-        )
+        env = self.env(spec, job.cell.task, cams, job.image_size, job.pointcloud_points if seen else None)
         ep = run_episode(
             policy,
             env,

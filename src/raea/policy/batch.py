@@ -244,6 +244,47 @@ def gather_retrieved(
     return out
 
 
+def encode_observation(
+    encoder: Any, cameras: Sequence[str], observation: Any, image_hw: tuple[int, int] | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """An environment observation's pooled vectors ``(V, d)`` and tokens ``(V, N, d)``, float32, as training
+    cached them (:func:`raea.train.features.cache_features`).
+
+    ``cameras`` are the run's: its cameras' images (``observation["images"]``, resized to ``image_hw``
+    when given) through the image encoder, or, for the state view (:data:`raea.schema.STATE_VIEW`),
+    ``observation["state"]`` through the state encoder.
+
+    Raises:
+        UserError: the observation lacks a camera or the state the run sees.
+    """
+    from raea.schema import STATE_VIEW
+
+    if list(cameras) == [STATE_VIEW]:
+        state = observation.get("state")
+        if state is None:
+            raise UserError(
+                f"the policy sees the environment state (the {STATE_VIEW!r} view) but the observation has no "
+                f"'state'; it has {sorted(observation)}"
+            )
+        pooled, tokens = encoder.encoders["state"].encode_tokens(np.asarray(state, np.float32).reshape(1, -1))
+        return np.asarray(pooled, np.float32), np.asarray(tokens, np.float32)
+    images = observation.get("images") or {}
+    missing = [c for c in cameras if c not in images]
+    if missing:
+        raise UserError(f"observation lacks camera(s) {missing}; it has {sorted(images)}")
+    frames = [np.asarray(images[c], np.uint8) for c in cameras]
+    if image_hw is not None:
+        frames = [resize_image(f, image_hw) for f in frames]
+    image = encoder.encoders["image"]
+    if len({f.shape for f in frames}) == 1:
+        pooled, tokens = image.encode_tokens(np.stack(frames))  # (V, 1280), (V, N, 1280)
+    else:
+        parts = [image.encode_tokens(f[None]) for f in frames]
+        pooled = np.concatenate([p for p, _ in parts])
+        tokens = np.concatenate([t for _, t in parts])
+    return np.asarray(pooled, np.float32), np.asarray(tokens, np.float32)
+
+
 def resize_image(image: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     """Resizes a uint8 ``(H, W, 3)`` image to ``hw`` with PIL bilinear, as training's images were
     rendered at that size (a no-op at the same size)."""

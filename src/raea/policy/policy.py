@@ -32,9 +32,9 @@ from raea.policy.batch import (
     Sample,
     check_query_mode,
     collate,
+    encode_observation,
     gather_retrieved,
     query_inputs,
-    resize_image,
     video_indices,
 )
 from raea.policy.configuration_raea import RAEAConfig
@@ -156,7 +156,7 @@ class RAEAPolicy:
         """One raw action ``(action_dim,)`` float32 for an observation dict.
 
         ``observation``: ``{"images": {camera: (H, W, 3) uint8}, "proprio": (proprio_dim,),
-        "instruction": str, ...}``.
+        "instruction": str, ...}``; a policy of the state view reads ``"state"`` in place of the images.
         """
         instruction = str(observation.get("instruction") or "")
         if not instruction:
@@ -193,23 +193,11 @@ class RAEAPolicy:
             self._instr_cache[instruction] = vec
         return vec
 
-    def _observation_features(self, images: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        missing = [c for c in self.cameras if c not in images]
-        if missing:
-            raise UserError(f"observation lacks camera(s) {missing}; it has {sorted(images)}")
-        frames = [np.asarray(images[c], np.uint8) for c in self.cameras]
-        if self.image_hw is not None:
-            frames = [resize_image(f, self.image_hw) for f in frames]
-        image = self.encoder.encoders["image"]
-        if len({f.shape for f in frames}) == 1:
-            pooled, tokens = image.encode_tokens(np.stack(frames))  # (V, 1280), (V, N, 1280)
-        else:
-            parts = [image.encode_tokens(f[None]) for f in frames]
-            pooled = np.concatenate([p for p, _ in parts])
-            tokens = np.concatenate([t for _, t in parts])
+    def _observation_features(self, observation: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        pooled, tokens = encode_observation(self.encoder, self.cameras, observation, self.image_hw)
         if self.pooled_tokens:  # a run trained on each camera's pooled vector as its one token
             tokens = pooled[:, None, :]
-        return np.asarray(pooled, np.float32), np.asarray(tokens, np.float32)
+        return pooled, tokens
 
     @torch.inference_mode()
     def predict_chunk(
@@ -221,7 +209,7 @@ class RAEAPolicy:
         instruction's first frame) rather than the observation alone (with the run's ``query`` "both").
         """
         c = self.config
-        pooled, tokens = self._observation_features(observation["images"])
+        pooled, tokens = self._observation_features(observation)
         instr = self._instruction_vector(instruction)
         proprio, pmask = self.embodiment.pad_proprio(np.asarray(observation["proprio"], np.float32))
         emb = self.embodiment.name

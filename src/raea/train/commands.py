@@ -28,7 +28,7 @@ from typing import Any
 import torch
 
 from raea.atomic import write_json_atomic
-from raea.datasets import EpisodeSource, open_dataset
+from raea.datasets import EpisodeSource, dataset_views, environment_state_dim, open_dataset
 from raea.device import describe_machine, resolve_device
 from raea.encoders.spoken import check_instruction_mode
 from raea.errors import UserError, differences
@@ -46,6 +46,7 @@ from raea.policy.modeling_raea import RAEAGenerator, param_count
 from raea.policy.persistence import bank_identity, save_generator
 from raea.policy.scope import MAX_ANCHOR, SCOPES, check_anchor
 from raea.run import CONFIG_NAME, STATS_NAME, SUMMARY_NAME, RunConfig, write_run_config
+from raea.schema import STATE_VIEW, check_views
 from raea.train.batches import DemoBatchSource, check_memory_demos, parse_memory_demos
 from raea.train.features import TOKEN_MODES, dataset_fingerprint, demo_features, demo_normalizer
 from raea.train.trainer import TrainConfig, Trainer, get_preset
@@ -313,7 +314,9 @@ def _with_init(cmd: TrainCmd) -> tuple[TrainCmd, _Init | None]:
     return replace(cmd, **train), _Init(run, generator.config, normalizer)
 
 
-def _image_hw(dataset: Any, camera: str) -> list[int]:
+def _image_hw(dataset: Any, camera: str) -> list[int] | None:
+    if camera == STATE_VIEW:
+        return None
     ft = (getattr(dataset, "info", None) or {}).get("features", {}).get(f"observation.images.{camera}")
     if ft and len(ft.get("shape", ())) == 3:
         return [int(ft["shape"][0]), int(ft["shape"][1])]
@@ -335,6 +338,7 @@ def _generator_config(cmd: TrainCmd, features: list, bank: Any | None, cameras: 
         chunk=cmd.chunk,
         n_cameras=len(cameras),
         image_tokens=int(features[0].tokens.shape[2]),
+        obs_dim=int(features[0].pooled.shape[2]),
         cross_attention=cmd.cross_attention,  # type: ignore[arg-type]
         fusion_gate=cmd.fusion_gate,
         status=cmd.status,  # type: ignore[arg-type]
@@ -434,7 +438,7 @@ def _run_config(
         method=cmd.method or ("raea" if bank is not None else "raea-noretrieval"),
         suite=_suite_of(dataset),
         cameras=tuple(cameras),
-        image_size=hw[0],
+        image_size=hw[0] if hw is not None else RunConfig.image_size,
         pointcloud_points=points,
         train_tasks=tuple(tasks),
         num_demos=len(features) // max(1, len(tasks)),
@@ -520,17 +524,31 @@ def _prepare(cmd: TrainCmd, encoder: Any | None, init: _Init | None = None) -> _
     cameras = (
         [c.strip() for c in cmd.cameras.split(",") if c.strip()] if cmd.cameras else list(dataset.cameras)
     )
-    unknown = [c for c in cameras if c not in dataset.cameras]
+    views = dataset_views(dataset)
+    unknown = [c for c in cameras if c not in views]
     if unknown:
-        raise UserError(
-            f"--cameras {unknown} are not in the demos {str(cmd.demos)!r}; it has {dataset.cameras}"
-        )
+        raise UserError(f"--cameras {unknown} are not in the demos {str(cmd.demos)!r}; it has {views}")
+    check_views(cameras)
     keep = _select_tasks(cmd, dataset)
     bank = MemoryBank.open(cmd.bank) if cmd.retrieval and cmd.bank is not None else None
+    state = cameras == [STATE_VIEW]
+    if bank is not None and (list(bank.manifest["cameras"]) == [STATE_VIEW]) != state:
+        raise UserError(
+            f"--cameras {','.join(cameras)} but the bank {str(cmd.bank)!r} encodes {','.join(bank.manifest['cameras'])}: "
+            f"a policy of the {STATE_VIEW!r} view needs a bank of it, and a policy of cameras a bank of cameras"
+        )
     if encoder is None:
-        encoder = encoders_for(bank.manifest["encoder"] if bank is not None else None)
+        encoder = encoders_for(
+            bank.manifest["encoder"] if bank is not None else None,
+            state_dim=environment_state_dim(dataset) if state else None,
+        )
     cache = Path(cmd.cache_dir or default_cache_dir() / "features")
     observation = parse_observation(cmd.observation)
+    if state and set(observation) - {"image"}:
+        raise UserError(
+            f"--observation {cmd.observation}: point clouds and video are images' companions; a policy of the "
+            f"{STATE_VIEW!r} view sees the state alone"
+        )
     bounds = _pointcloud_bounds(cmd, dataset) if "pointcloud" in observation else None
     features = demo_features(
         dataset,

@@ -82,11 +82,13 @@ def dataset_fingerprint(dataset: Any) -> str:
 
 
 def _encode_episode(dataset: Any, i: int, encoder: Any, cameras: list[str]) -> dict[str, np.ndarray]:
+    from raea.encoders import observation_modality
+
     ep = dataset.load_episode(i, cameras=cameras)
-    image, text = encoder.encoders["image"], encoder.encoders["text"]
+    image, text = encoder.encoders[observation_modality(encoder)], encoder.encoders["text"]
     pooled, tokens = [], []
     for cam in cameras:
-        p, t = image.encode_tokens(ep.images[cam])  # (T, 1280), (T, N, 1280)
+        p, t = image.encode_tokens(ep.view(cam))  # (T, 1280), (T, N, 1280); or the state's (T, 512)
         pooled.append(p)
         tokens.append(t)
     actions, amask = ep.embodiment.pad_action(ep.actions)
@@ -482,6 +484,8 @@ def demo_features(
     (:func:`with_observation_modality`, with ``pointcloud_bounds`` for a point cloud)."""
     features = cache_features(dataset, encoder, cameras, cache_root, tokens=tokens, progress=progress)
     features = with_instruction_modality(features, dataset, instruction, encoder.encoders["text"])
+    if "pointcloud" not in observation:
+        return features
     return with_observation_modality(
         features,
         dataset,

@@ -40,10 +40,23 @@ from pathlib import Path
 from typing import Any
 
 from raea.errors import UserError, suggest
-from raea.eval.reproduce.generalist_presets import BLIND, FEW, KIND, METHODS, RELATIVE, GeneralistPreset
+from raea.eval.reproduce.generalist_presets import (
+    BLIND,
+    FEW,
+    KIND,
+    METHODS,
+    RELATIVE,
+    SEES_STATE,
+    STATE,
+    GeneralistPreset,
+    on_state,
+)
 from raea.sim.base import SuiteSpec, get_suite
 
 DONE = ".done"
+FINE_TUNED = ("gen-ft", "mtbc-ft", "mtbc")
+"""The methods that start from a generalist network and train it on the N demos (``mtbc``: zero steps,
+no memory)."""
 
 
 @dataclass(frozen=True)
@@ -81,9 +94,16 @@ class Generalist:
     def demos_dir(self, task: str, n: int) -> Path:
         return self.work / "demos" / f"{task}-{n}"
 
-    def bank(self, n: int | None = None) -> Path:
-        """The training tasks' bank, or (``n``) its copy holding the held-out tasks' ``n`` demos too."""
-        return self.work / "banks" / ("train" if n is None else f"train+heldout-{n}")
+    def bank(self, n: int | None = None, state: bool = False) -> Path:
+        """The training tasks' bank, or (``n``) its copy holding the held-out tasks' ``n`` demos too; with
+        ``state``, the same of the state view (``--cameras state``)."""
+        name = "train-state" if state else "train"
+        return self.work / "banks" / (name if n is None else f"{name}+heldout-{n}")
+
+    @property
+    def views(self) -> tuple[bool, ...]:
+        """The banks the methods need: of the cameras (``False``), of the state view (``True``)."""
+        return tuple(s for s in (False, True) if any(on_state(m) == s for m in self.preset.methods))
 
     def generalist(self, kind: str, seed: int) -> Path:
         return self.work / kind / f"seed{seed}"
@@ -93,7 +113,7 @@ class Generalist:
         out = []
         for n in self.preset.demos:
             for m in self.preset.methods:
-                if m == "mtbc" or (m == "play" and seed != self.preset.train_seeds[0]):
+                if m == "mtbc" or (m.startswith("play") and seed != self.preset.train_seeds[0]):
                     continue
                 out += [
                     Job(m, t, n, seed, self.work / "runs" / m / f"{t}-{n}-seed{seed}") for t in self.heldout
@@ -135,41 +155,42 @@ def collect(g: Generalist) -> None:
 
 
 def banks(g: Generalist) -> None:
-    """The training tasks' bank, then one copy per N with the held-out tasks' N demos added (atomic)."""
-    from raea.bank import add_episodes
+    """The training tasks' bank, then one copy per N with the held-out tasks' N demos added (atomic); of
+    the cameras and of the state view, as the methods need them."""
+    from raea.bank import MemoryBank, add_episodes
     from raea.bank.commands import BuildCmd, run_build
     from raea.datasets import open_dataset
     from raea.encoders import encoders_for
 
-    train = g.bank()
-    if not _done(g, train).exists():
-        _log(f"bank build {g.work / 'demos' / 'train'} -> {train}")
-        p = g.preset
-        build = BuildCmd(
-            source=(g.work / "demos" / "train",),
-            out=train,
-            fragment_length=p.fragment_length,
-            stride=p.stride,
-            progress=False,
-        )
-        run_build(build)
-        _mark(g, train)
-    for n in g.preset.demos:
-        grown = g.bank(n)
-        if _done(g, grown).exists():
-            continue
-        _log(f"bank add the held-out tasks' {n} demos -> {grown}")
-        tmp = grown.with_name(grown.name + ".tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
-        shutil.copytree(train, tmp)
-        from raea.bank import MemoryBank
-
-        encoder = encoders_for(MemoryBank.open(tmp).manifest["encoder"])
-        sources = [(str(g.demos_dir(t, n)), open_dataset(g.demos_dir(t, n))) for t in g.heldout]
-        add_episodes(tmp, sources, encoder, progress=False)
-        shutil.rmtree(grown, ignore_errors=True)
-        tmp.rename(grown)
-        _mark(g, grown)
+    for state in g.views:
+        train = g.bank(state=state)
+        if not _done(g, train).exists():
+            _log(f"bank build {g.work / 'demos' / 'train'} -> {train}")
+            p = g.preset
+            build = BuildCmd(
+                source=(g.work / "demos" / "train",),
+                out=train,
+                fragment_length=p.fragment_length,
+                stride=p.stride,
+                cameras=STATE["cameras"] if state else None,
+                progress=False,
+            )
+            run_build(build)
+            _mark(g, train)
+        for n in g.preset.demos:
+            grown = g.bank(n, state)
+            if _done(g, grown).exists():
+                continue
+            _log(f"bank add the held-out tasks' {n} demos -> {grown}")
+            tmp = grown.with_name(grown.name + ".tmp")
+            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.copytree(train, tmp)
+            encoder = encoders_for(MemoryBank.open(tmp).manifest["encoder"])
+            sources = [(str(g.demos_dir(t, n)), open_dataset(g.demos_dir(t, n))) for t in g.heldout]
+            add_episodes(tmp, sources, encoder, progress=False)
+            shutil.rmtree(grown, ignore_errors=True)
+            tmp.rename(grown)
+            _mark(g, grown)
 
 
 def train_generalists(g: Generalist, seed: int, report: Path, threads: int | None = None) -> None:
@@ -188,6 +209,8 @@ def train_generalists(g: Generalist, seed: int, report: Path, threads: int | Non
         ("gen-few", "the same, trained with a memory of 1-5 demos", FEW),
         ("gen-few-interp", "the same with REGENT's interpolation", {**FEW, "anchor_training": p.interp}),
         ("mtbc", "multi-task BC", {"k": 0}),
+        ("gen-rel-state", "gen-rel on the simulator state", {**RELATIVE, **STATE}),
+        ("gen-state", "the generalist on REGENT's inputs (its state, no instruction)", SEES_STATE),
     )
     needed = [n for n in networks if any(KIND.get(m) == n[0] for m in p.methods)]
     pending = [n for n in needed if not (g.generalist(n[0], seed) / DONE).exists()]
@@ -214,7 +237,7 @@ def _train_network(g: Generalist, kind: str, seed: int, extra: dict[str, Any], t
     cmd = TrainCmd(
         demos=g.work / "demos" / "train",
         out=out,
-        bank=g.bank() if kind != "mtbc" else None,
+        bank=g.bank(state=on_state(kind)) if kind != "mtbc" else None,
         seed=seed,
         steps=p.gen_steps,
         val_demos=g.work / "demos" / "val",
@@ -241,27 +264,19 @@ def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
         **({"threads": threads} if threads else {}),
     }
     _log(f"{m} {job.task} N={job.demos} seed {job.seed}")
-    if m == "play":
+    state = on_state(m)
+    if m in ("play", "play-state"):
         from raea.baselines.play import build_play
 
-        build_play(g.bank(job.demos), demos, job.run, scope="task", seed=job.seed)
-    elif m in (
-        "gen",
-        "gen-instr",
-        "gen-anchor",
-        "gen-interp",
-        "gen-blind",
-        "gen-rel",
-        "gen-few",
-        "gen-few-interp",
-    ):
+        build_play(g.bank(job.demos, state), demos, job.run, scope="task", seed=job.seed)
+    elif m in KIND and m not in FINE_TUNED:  # a generalist with the N demos in memory, zero steps
         scope = "instruction" if m == "gen-instr" else "task"
         anchor = p.anchor if m == "gen-anchor" else None
         init = g.generalist(KIND[m], job.seed)
         cmd = TrainCmd(
             demos=demos,
             out=job.run,
-            bank=g.bank(job.demos),
+            bank=g.bank(job.demos, state),
             init=init,
             steps=0,
             retrieval_scope=scope,
@@ -269,7 +284,7 @@ def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
             **common,
         )
         run_training(cmd)
-    elif m in ("gen-ft", "mtbc-ft", "mtbc"):
+    elif m in FINE_TUNED:
         kind = m.split("-")[0]
         steps = 0 if m == "mtbc" else p.ft_steps
         options = {"instruction_dropout": p.gen.get("instruction_dropout", 0.0)} if kind == "gen" else {}
@@ -287,9 +302,12 @@ def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
             **common,
         )
         run_training(cmd)
-    elif m in ("bc", "raea"):
+    elif m in ("bc", "raea", "bc-state"):
         bank = g.bank() if m == "raea" else None
-        cmd = TrainCmd(demos=demos, out=job.run, bank=bank, k=4 if bank else 0, steps=p.task_steps, **common)
+        views = STATE if state else {}
+        cmd = TrainCmd(
+            demos=demos, out=job.run, bank=bank, k=4 if bank else 0, steps=p.task_steps, **views, **common
+        )
         run_training(cmd)
     else:
         raise UserError(f"unknown generalist method {m!r}.{suggest(m, METHODS)}")

@@ -33,6 +33,13 @@ METHODS: dict[str, str] = {
     "bc": "per-task BC trained on the N demos (the retrieval-off network of raea reproduce)",
     "raea": "per-task RAEA on the N demos, retrieving from the training tasks' bank (the paper's rule)",
     "play": "retrieve-and-play: the nearest fragment of the task's N demos, its actions played",
+    "gen-rel-state": "gen-rel on the simulator state in place of images (REGENT's input), its own bank",
+    "gen-state": (
+        "REGENT's inputs: its own state and the retrieved fragments' actions, proprio and states relative "
+        "to its own; no instruction"
+    ),
+    "bc-state": "per-task BC on the N demos' states",
+    "play-state": "retrieve-and-play by the state's distance (REGENT's 1-nearest-neighbour baseline)",
 }
 """Method label -> what it is (the report's legend)."""
 
@@ -49,6 +56,8 @@ KIND: dict[str, str] = {
     "gen-few-interp": "gen-few-interp",
     "mtbc": "mtbc",
     "mtbc-ft": "mtbc",
+    "gen-rel-state": "gen-rel-state",
+    "gen-state": "gen-state",
 }
 """Method -> the generalist network it runs (trained once per seed under ``WORK/KIND/seedS``)."""
 
@@ -66,6 +75,19 @@ RELATIVE: dict[str, Any] = {**BLIND, "fragment_tokens": "relative"}
 FEW: dict[str, Any] = {**RELATIVE, "memory_demos": "1-5"}
 """``gen-few``'s options: ``gen-rel`` trained with a memory as small as a new task's (the N of the
 comparison's paper preset reach 10; 1-5 is the range of the target)."""
+
+
+STATE: dict[str, Any] = {"cameras": "state"}
+"""The ``-state`` methods' ``raea train`` option: the simulator state vector in place of the cameras
+(``--cameras state``), with a bank of the state view."""
+
+SEES_STATE: dict[str, Any] = {**STATE, "instruction_dropout": 1.0, "fragment_tokens": "relative"}
+"""``gen-state``'s options: REGENT's inputs (its own state and the retrieved fragments, no instruction)."""
+
+
+def on_state(method: str) -> bool:
+    """Whether ``method`` sees the simulator state (its name ends in ``-state``) rather than the cameras."""
+    return method.endswith("-state")
 
 
 @dataclass(frozen=True)

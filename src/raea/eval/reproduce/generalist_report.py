@@ -18,7 +18,7 @@ from raea.eval.stats import compare, format_comparison, wilson_interval
 
 N_FREE = ("mtbc",)
 """Methods evaluated once, at N = 0 (they never see the held-out demos): compared at every N."""
-ONE_SEED = ("play",)
+ONE_SEED = ("play", "play-state")
 """Deterministic methods evaluated at the first training seed only: paired with every seed's cells."""
 
 
@@ -109,7 +109,7 @@ def _plot(g: Any, cells: Sequence[Any], refs: Sequence[Any], path: Path) -> bool
             lo.append(100 * (k / total - low))
             hi.append(100 * (high - k / total))
             rs.append(normalised_return(at, refs))
-        style = "--" if m in N_FREE or m == "play" else "-"
+        style = "--" if m in N_FREE or m in ONE_SEED else "-"
         ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, linestyle=style, label=m)
         bx.plot(
             [x for x, r in zip(xs, rs, strict=True) if r is not None],
@@ -188,7 +188,7 @@ def write_report(
 
     ``rewritten``: the cells were recorded earlier (``--report-only``), perhaps on another machine: the
     header gives when they were measured rather than naming this machine."""
-    from raea.eval.reproduce.generalist_presets import METHODS
+    from raea.eval.reproduce.generalist_presets import METHODS, on_state
 
     out.mkdir(parents=True, exist_ok=True)
     p, demos = g.preset, list(g.preset.demos)
@@ -226,11 +226,11 @@ def write_report(
     by_start = _by_start(cells, demos, seeds)
     for n in demos:
         for m in methods:
-            if m == "bc":
-                continue
-            c = compare(by_start, m, "bc", n)
-            if c is not None:
-                lines.append(f"- N = {n}: {format_comparison(c)}")
+            # every method against BC on images; a method of the state view against BC on states too
+            for base in ("bc", "bc-state") if on_state(m) else ("bc",):
+                c = compare(by_start, m, base, n) if m != base else None
+                if c is not None:
+                    lines.append(f"- N = {n}: {format_comparison(c)}")
     lines += [
         "",
         f"## REGENT's normalised return (first {p.return_steps} steps; 0 = random, 1 = the scripted expert)",
