@@ -15,6 +15,7 @@ from raea.atomic import (
     atomic_path,
     publish,
     remove_temp_files,
+    save_npy_atomic,
     save_npz_atomic,
     temp_path,
     write_bytes_atomic,
@@ -135,3 +136,15 @@ def test_dataset_json_keeps_lerobot_formatting(tmp_path: Path, fsyncs: list[tupl
     fsyncs.clear()
     fmt.write_json(path, {"task": 1}, sync=False)
     assert fsyncs == [] and json.loads(path.read_text()) == {"task": 1}
+
+
+def test_two_writers_of_one_npy_each_rename_a_whole_file(tmp_path) -> None:
+    """Two processes caching the same features write one file at once: neither trips over the other's
+    temp file (a fixed temp name made the second rename fail), and the file is one writer's whole."""
+    final = tmp_path / "ep-00000.pooled.npy"
+    with atomic_path(final, suffix=".npy", fsync=False) as first:
+        np.save(first, np.zeros(3))
+        save_npy_atomic(final, np.ones(3), fsync=False)  # the other writer, while the first is mid-write
+        assert np.array_equal(np.load(final), np.ones(3))
+    assert np.array_equal(np.load(final), np.zeros(3))
+    assert [p.name for p in tmp_path.iterdir()] == [final.name]

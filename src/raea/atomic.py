@@ -155,6 +155,14 @@ def save_npz_atomic(path: str | Path, **arrays: Any) -> None:
         np.savez(tmp, **arrays)
 
 
+def save_npy_atomic(path: str | Path, array: np.ndarray, *, fsync: bool = True) -> None:
+    """Saves ``array`` as a ``.npy`` at ``path`` atomically, through a temp file of its own, so that
+    processes writing the same file at once (two training runs caching one dataset's features) each
+    rename a whole file into place."""
+    with atomic_path(path, suffix=".npy", fsync=fsync) as tmp:
+        np.save(tmp, array)
+
+
 def acquire_lock(folder: str | Path, name: str, what: str, error: type[Exception] = UserError) -> int:
     """Takes an exclusive ``flock`` on ``folder/name`` (creating both); returns the lock file's descriptor.
 

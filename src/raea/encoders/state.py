@@ -14,7 +14,8 @@ kernels and is L2-normalised, so distances at every scale count: the short one r
 frames (a median of 0.02-0.04 between demos of one Meta-World task), the long one whole phases of a
 task (0.2-0.4 between random frames of a task). Beyond about twice the longest scale the similarity is
 near 0 and no longer ranks. With a memory of one other demo of a Meta-World training task, the frame
-this map ranks first is within 6% of the nearest frame's L2 distance in 90% of queries (BENCHMARKS.md).
+this map ranks first is within 10% of the nearest frame's L2 distance in 90% of queries, and within 5%
+with five demos (``benchmarks/bench_state_retrieval.py``, BENCHMARKS.md).
 The map is seeded and never trained, like the fusion's projections.
 """
 

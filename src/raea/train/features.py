@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,7 +25,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from raea.atomic import save_npz_atomic, write_json_atomic
+from raea.atomic import save_npy_atomic, save_npz_atomic, write_json_atomic
 from raea.errors import UserError
 from raea.integrity import Stamps, check_file, sha256_file
 from raea.policy.normalize import Normalizer, compute_normalizer
@@ -342,9 +341,7 @@ def _write_entry(entry: _Entry, arrays: dict[str, np.ndarray], tokens: str, stam
     token_map = arrays.pop("tokens")
     entry.sums, entry.changed = {}, True
     if tokens == "spatial" or entry.tokens.exists():
-        tmp = entry.tokens.with_name(f".{entry.tokens.stem}.tmp.npy")
-        np.save(tmp, token_map)
-        os.replace(tmp, entry.tokens)
+        save_npy_atomic(entry.tokens, token_map, fsync=False)
         entry.record(entry.tokens, stamps)
     save_npz_atomic(entry.npz, **arrays)
     entry.record(entry.npz, stamps)
@@ -379,9 +376,7 @@ def _mapped(path: Path, values: np.ndarray) -> np.ndarray:
         del mapped
     except (OSError, ValueError):  # missing, or not a readable .npy
         pass
-    tmp = path.with_name(f".{path.stem}.tmp.npy")
-    np.save(tmp, values)
-    os.replace(tmp, path)
+    save_npy_atomic(path, values, fsync=False)
     return np.load(path, mmap_mode="r")
 
 
@@ -457,9 +452,7 @@ def with_observation_modality(
         if not path.is_file():
             ep = dataset.load_episode(i, images=False)
             assert ep.pointcloud is not None
-            tmp = folder / f".ep-{i:05d}.tmp.npy"
-            np.save(tmp, encoder.encode_episode(ep.pointcloud))
-            os.replace(tmp, path)
+            save_npy_atomic(path, encoder.encode_episode(ep.pointcloud), fsync=False)
         vecs = np.load(path)
         if len(vecs) != f.length:
             raise UserError(f"episode {f.episode_id}: {len(vecs)} cached point clouds for {f.length} steps")
