@@ -40,6 +40,8 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         "play",
         "gen-rel-state",
         "gen-state",
+        "gen-state-anchor",
+        "gen-state-interp",
         "bc-state",
         "play-state",
     )
@@ -54,7 +56,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         gen["num_demos"] == 2 and gen["memory_tasks"] == ["reach-left"] and gen["retrieval_scope"] == "task"
     )
     cells = list((report / "cells").rglob("*.json"))
-    assert len(cells) == 2 * 17 + 1 + 2  # 17 methods at each N, zero-shot MT-BC once, expert and random
+    assert len(cells) == 2 * 19 + 1 + 2  # 19 methods at each N, zero-shot MT-BC once, expert and random
     interp = json.loads((work / "runs" / "gen-interp" / "reach-left-2-seed0" / "config.json").read_text())
     assert interp["generator"]["anchor_lambda"] > 0 and interp["init"]["path"].endswith("gen-interp/seed0")
     blind_kinds = (
@@ -84,12 +86,20 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
             "mtbc",
             "gen-rel-state",
             "gen-state",
+            "gen-state-interp",
         )
     }
     # the -state methods see the simulator state, not the cameras, and retrieve from a bank of it
     state_bank = json.loads((work / "banks" / "train-state+heldout-2" / "manifest.json").read_text())
     assert state_bank["cameras"] == ["state"] and "state" in state_bank["encoder"]["encoders"]
-    for method in ("gen-rel-state", "gen-state", "bc-state", "play-state"):
+    for method in (
+        "gen-rel-state",
+        "gen-state",
+        "gen-state-anchor",
+        "gen-state-interp",
+        "bc-state",
+        "play-state",
+    ):
         run = json.loads((work / "runs" / method / "reach-left-2-seed0" / "config.json").read_text())
         assert run["cameras"] == ["state"], method
         assert (run.get("bank_path") or "").endswith("train-state+heldout-2") == (method != "bc-state")
@@ -97,6 +107,13 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         "generator"
     ]
     assert sees["use_observation"] and not sees["use_instruction"] and sees["fragment_tokens"] == "relative"
+    anchored = json.loads(
+        (work / "runs" / "gen-state-anchor" / "reach-left-2-seed0" / "config.json").read_text()
+    )
+    interp = json.loads(
+        (work / "runs" / "gen-state-interp" / "reach-left-2-seed0" / "config.json").read_text()
+    )
+    assert anchored["anchor"] == interp["generator"]["anchor_lambda"] == 3.4
     assert "gen-rel-state vs bc-state" in text.replace("`", "")
     precision = [
         r["retrieval_precision"]

@@ -211,6 +211,11 @@ def train_generalists(g: Generalist, seed: int, report: Path, threads: int | Non
         ("mtbc", "multi-task BC", {"k": 0}),
         ("gen-rel-state", "gen-rel on the simulator state", {**RELATIVE, **STATE}),
         ("gen-state", "the generalist on REGENT's inputs (its state, no instruction)", SEES_STATE),
+        (
+            "gen-state-interp",
+            "the same with REGENT's interpolation",
+            {**SEES_STATE, "anchor_training": p.state_interp},
+        ),
     )
     needed = [n for n in networks if any(KIND.get(m) == n[0] for m in p.methods)]
     pending = [n for n in needed if not (g.generalist(n[0], seed) / DONE).exists()]
@@ -271,7 +276,7 @@ def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
         build_play(g.bank(job.demos, state), demos, job.run, scope="task", seed=job.seed)
     elif m in KIND and m not in FINE_TUNED:  # a generalist with the N demos in memory, zero steps
         scope = "instruction" if m == "gen-instr" else "task"
-        anchor = p.anchor if m == "gen-anchor" else None
+        anchor = {"gen-anchor": p.anchor, "gen-state-anchor": p.state_interp}.get(m)
         init = g.generalist(KIND[m], job.seed)
         cmd = TrainCmd(
             demos=demos,

@@ -38,6 +38,8 @@ METHODS: dict[str, str] = {
         "REGENT's inputs: its own state and the retrieved fragments' actions, proprio and states relative "
         "to its own; no instruction"
     ),
+    "gen-state-anchor": "gen-state with REGENT's output anchoring at inference",
+    "gen-state-interp": "gen-state trained with REGENT's interpolation (REGENT's own recipe)",
     "bc-state": "per-task BC on the N demos' states",
     "play-state": "retrieve-and-play by the state's distance (REGENT's 1-nearest-neighbour baseline)",
 }
@@ -58,6 +60,8 @@ KIND: dict[str, str] = {
     "mtbc-ft": "mtbc",
     "gen-rel-state": "gen-rel-state",
     "gen-state": "gen-state",
+    "gen-state-anchor": "gen-state",
+    "gen-state-interp": "gen-state-interp",
 }
 """Method -> the generalist network it runs (trained once per seed under ``WORK/KIND/seedS``)."""
 
@@ -68,6 +72,12 @@ query, and the network sees its task only through the fragments' status informat
 INTERP = 1.5
 """``gen-interp``'s lambda (BENCHMARKS.md: chosen on the training bank so that a training sample's nearest
 fragment of another demo gets about half the weight)."""
+
+STATE_INTERP = 3.4
+"""The state view's lambda, for ``gen-state-interp`` and ``gen-state-anchor``: the same rule as
+:data:`INTERP`, on the training tasks' bank of the state view (``ln 2`` over the median distance of a
+training fragment to its task's nearest fragment of another demo, in the bank's distance scale;
+``benchmarks/anchor_distances.py``, BENCHMARKS.md)."""
 
 RELATIVE: dict[str, Any] = {**BLIND, "fragment_tokens": "relative"}
 """``gen-rel``'s options: ``gen-blind``'s fragments also show their observation minus the current one."""
@@ -86,8 +96,9 @@ SEES_STATE: dict[str, Any] = {**STATE, "instruction_dropout": 1.0, "fragment_tok
 
 
 def on_state(method: str) -> bool:
-    """Whether ``method`` sees the simulator state (its name ends in ``-state``) rather than the cameras."""
-    return method.endswith("-state")
+    """Whether ``method`` (or network kind) sees the simulator state rather than the cameras: its name has
+    the word ``state`` (``bc-state``, ``gen-state-interp``)."""
+    return "state" in method.split("-")
 
 
 @dataclass(frozen=True)
@@ -108,6 +119,8 @@ class GeneralistPreset:
             default 16, which a many-task training run pays for at every step).
         anchor: the anchoring lambda of ``gen-anchor``.
         interp: the interpolation lambda ``gen-interp`` is trained with.
+        state_interp: the lambda of ``gen-state-interp`` (trained in) and ``gen-state-anchor`` (at
+            inference).
         return_steps: steps of the episode return (REGENT's 100-step Meta-World episodes).
         max_steps: rollout step limit (``None`` = the suite's).
         videos: rollout videos per cell.
@@ -130,6 +143,7 @@ class GeneralistPreset:
     stride: int = 4
     anchor: float = 10.0
     interp: float = INTERP
+    state_interp: float = STATE_INTERP
     return_steps: int = 100
     max_steps: int | None = None
     videos: int = 1
