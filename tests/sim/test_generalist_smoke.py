@@ -8,6 +8,7 @@ import pytest
 import toy_suite
 
 from raea.cli import main
+from raea.eval.reproduce.generalist_presets import on_state
 from raea.sim.base import register_suite, unregister_suite
 
 
@@ -92,14 +93,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     # the -state methods see the simulator state, not the cameras, and retrieve from a bank of it
     state_bank = json.loads((work / "banks" / "train-state+heldout-2" / "manifest.json").read_text())
     assert state_bank["cameras"] == ["state"] and "state" in state_bank["encoder"]["encoders"]
-    for method in (
-        "gen-rel-state",
-        "gen-state",
-        "gen-state-anchor",
-        "gen-state-interp",
-        "bc-state",
-        "play-state",
-    ):
+    for method in (m for m in methods if on_state(m)):
         run = json.loads((work / "runs" / method / "reach-left-2-seed0" / "config.json").read_text())
         assert run["cameras"] == ["state"], method
         assert (run.get("bank_path") or "").endswith("train-state+heldout-2") == (method != "bc-state")
