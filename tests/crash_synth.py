@@ -185,7 +185,7 @@ def _patch_fake_encoders() -> None:
     import raea.encoders as enc
 
     enc.load_encoders = lambda *a, **k: fake_encoder()  # type: ignore[assignment]
-    enc.encoders_for = lambda identity=None: fake_encoder()  # type: ignore[assignment]
+    enc.encoders_for = lambda identity=None, state_dim=None: fake_encoder()  # type: ignore[assignment]
 
 
 def _main(argv: list[str]) -> int:

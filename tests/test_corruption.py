@@ -484,7 +484,9 @@ def _consumers(kind: Kind, root: Path, clean: Clean, monkeypatch: pytest.MonkeyP
     if kind.artefact == "bank":
         import raea.encoders
 
-        monkeypatch.setattr(raea.encoders, "encoders_for", lambda identity=None: fake_encoder())
+        monkeypatch.setattr(
+            raea.encoders, "encoders_for", lambda identity=None, state_dim=None: fake_encoder()
+        )
         rc = main(["bank", "query", "--bank", str(root), "--text", "do hammer-v3", "--k", "2"])
         return {
             "MemoryBank.open + payload/search": _outcome(

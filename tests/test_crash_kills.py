@@ -119,7 +119,7 @@ def test_cli_resumes_an_interrupted_bank_build(tmp_path: Path, monkeypatch: pyte
 
     monkeypatch.setenv("RAEA_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(raea.encoders, "load_encoders", lambda *a, **k: fake_encoder())
-    monkeypatch.setattr(raea.encoders, "encoders_for", lambda identity=None: fake_encoder())
+    monkeypatch.setattr(raea.encoders, "encoders_for", lambda identity=None, state_dim=None: fake_encoder())
     source = write_dataset(tmp_path / "ds", ["hammer-v3"], 2, 40)
     argv = ["bank", "build", "--source", str(source), "--out", str(tmp_path / "bank")]
     argv += ["--commit-every", "4", "--no-progress"]

@@ -157,7 +157,7 @@ def test_policy_round_trip_text_and_no_diversity(world, monkeypatch) -> None:
     import raea.encoders
     from raea.run import load_policy
 
-    monkeypatch.setattr(raea.encoders, "encoders_for", lambda identity: enc)
+    monkeypatch.setattr(raea.encoders, "encoders_for", lambda identity, state_dim=None: enc)
     loaded = load_policy(cmd.out)
     assert isinstance(loaded, RAEAPolicy)
     assert loaded.query_mode == "text" and loaded.retriever.config.diversity_threshold is None

@@ -45,7 +45,8 @@ class BuildCmd:
     stride: int = DEFAULT_STRIDE
     """Steps between fragment starts."""
     cameras: str | None = None
-    """Comma-separated cameras whose keyframes are encoded (default: every camera of the first dataset)."""
+    """Comma-separated cameras whose keyframes are encoded (default: every camera of the first dataset);
+    "state" alone: the keyframes' environment state (observation.environment_state) in place of images."""
     batch_size: int = 64
     """Fragments per encoder batch."""
     commit_every: int = 512

@@ -128,7 +128,8 @@ class TrainCmd:
         d_model: generator width.
         layers: Transformer layers of each stage (main branch, retrieved-policy processor, after fusion).
         lr: overrides the preset's learning rate.
-        cameras: comma-separated cameras to use (default: all of the dataset's).
+        cameras: comma-separated cameras to use (default: all of the dataset's); "state" alone: the
+            simulator's environment state in place of images (REGENT's input; needs a bank of it).
         cache_dir: feature cache root (default: $RAEA_CACHE/features or ~/.cache/raea/features).
         checkpoint_every: steps between checkpoints.
         threads: torch intra-op threads (2 = the machine's cores; 1 is faster when other jobs share them).
