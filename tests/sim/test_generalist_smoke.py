@@ -43,6 +43,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         "gen-state",
         "gen-state-anchor",
         "gen-state-interp",
+        "gen-state-ft",
         "bc-state",
         "play-state",
     )
@@ -57,7 +58,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         gen["num_demos"] == 2 and gen["memory_tasks"] == ["reach-left"] and gen["retrieval_scope"] == "task"
     )
     cells = list((report / "cells").rglob("*.json"))
-    assert len(cells) == 2 * 19 + 1 + 2  # 19 methods at each N, zero-shot MT-BC once, expert and random
+    assert len(cells) == 2 * 20 + 1 + 2  # 20 methods at each N, zero-shot MT-BC once, expert and random
     interp = json.loads((work / "runs" / "gen-interp" / "reach-left-2-seed0" / "config.json").read_text())
     assert interp["generator"]["anchor_lambda"] > 0 and interp["init"]["path"].endswith("gen-interp/seed0")
     blind_kinds = (
@@ -109,6 +110,10 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     )
     assert anchored["anchor"] == interp["generator"]["anchor_lambda"] == 3.4
     assert "gen-rel-state vs bc-state" in text.replace("`", "")
+    # gen-state-ft: gen-state's weights trained on the N demos, its memory and inputs kept
+    ft = json.loads((work / "runs" / "gen-state-ft" / "reach-left-2-seed0" / "config.json").read_text())
+    assert ft["init"]["path"].endswith("gen-state/seed0") and ft["train"]["steps"] == 2
+    assert ft["train"]["instruction_dropout"] == 1.0 and not ft["generator"]["use_instruction"]
     precision = [
         r["retrieval_precision"]
         for p in cells

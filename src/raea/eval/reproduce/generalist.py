@@ -20,7 +20,9 @@ then every method rolls out from the same starts:
   fine-tuned on the N demos;
 - ``bc``: per-task BC on the N demos (the retrieval-off network of ``raea reproduce``); ``raea``:
   per-task RAEA retrieving from the training tasks' bank (the paper's rule);
-- ``play``: retrieve-and-play, the nearest fragment of the task's memory played (deterministic: one seed).
+- ``play``: retrieve-and-play, the nearest fragment of the task's memory played (deterministic: one seed);
+- the ``-state`` methods: the same on the simulator state in place of the cameras (REGENT's input), with
+  a bank of the state view; ``gen-state`` sees REGENT's inputs, and ``gen-state-ft`` is it fine-tuned.
 
 Settings are chosen on training-task validation (``--val-demos`` of the generalist, and tasks left out of
 it), never on the evaluation starts. Every stage resumes and skips finished work; runs go seed-major
@@ -54,7 +56,7 @@ from raea.eval.reproduce.generalist_presets import (
 from raea.sim.base import SuiteSpec, get_suite
 
 DONE = ".done"
-FINE_TUNED = ("gen-ft", "mtbc-ft", "mtbc")
+FINE_TUNED = ("gen-ft", "gen-state-ft", "mtbc-ft", "mtbc")
 """The methods that start from a generalist network and train it on the N demos (``mtbc``: zero steps,
 no memory)."""
 
@@ -290,17 +292,19 @@ def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
         )
         run_training(cmd)
     elif m in FINE_TUNED:
-        kind = m.split("-")[0]
+        kind = KIND[m]
         steps = 0 if m == "mtbc" else p.ft_steps
-        options = {"instruction_dropout": p.gen.get("instruction_dropout", 0.0)} if kind == "gen" else {}
+        # the instruction is dropped as often as in the network's own training (gen-state: always)
+        dropout = SEES_STATE["instruction_dropout"] if state else p.gen.get("instruction_dropout", 0.0)
+        options = {} if kind == "mtbc" else {"instruction_dropout": dropout}
         cmd = TrainCmd(
             demos=demos,
             out=job.run,
-            bank=g.bank(job.demos) if kind == "gen" else None,
+            bank=None if kind == "mtbc" else g.bank(job.demos, state),
             init=g.generalist(kind, job.seed),
             steps=steps,
             lr=p.ft_lr,
-            retrieval_scope="task" if kind == "gen" else "all",
+            retrieval_scope="all" if kind == "mtbc" else "task",
             batch_size=int(p.gen.get("batch_size", 32)),
             checkpoint_every=max(steps, 1),
             **options,

@@ -40,6 +40,7 @@ METHODS: dict[str, str] = {
     ),
     "gen-state-anchor": "gen-state with REGENT's output anchoring at inference",
     "gen-state-interp": "gen-state trained with REGENT's interpolation (REGENT's own recipe)",
+    "gen-state-ft": "gen-state fine-tuned on the N demos (as gen-ft)",
     "bc-state": "per-task BC on the N demos' states",
     "play-state": "retrieve-and-play by the state's distance (REGENT's 1-nearest-neighbour baseline)",
 }
@@ -62,6 +63,7 @@ KIND: dict[str, str] = {
     "gen-state": "gen-state",
     "gen-state-anchor": "gen-state",
     "gen-state-interp": "gen-state-interp",
+    "gen-state-ft": "gen-state",
 }
 """Method -> the generalist network it runs (trained once per seed under ``WORK/KIND/seedS``)."""
 
