@@ -135,4 +135,5 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     assert main([*args, "--report-only", "--methods", "gen,bc"]) == 0
     text = (report / "REPORT.md").read_text()
     assert "| gen |" in text and "| bc |" in text and "| play |" not in text
+    assert "| gen | 0 | 4 |" in text and "| gen-state | 0 |" not in text  # only the methods' networks
     assert main([*args, "--report-only", "--seeds", "7"]) == 2  # nothing recorded for that seed

@@ -46,7 +46,7 @@ class GeneralistCmd:
         rollouts: override rollouts per cell.
         methods: override the methods (comma-separated).
         gen_steps: override the generalist's (and multi-task BC's) training steps.
-        ft_steps: override the fine-tune steps of ``gen-ft`` and ``mtbc-ft``.
+        ft_steps: override the fine-tune steps of ``gen-ft``, ``gen-state-ft`` and ``mtbc-ft``.
         workers: processes for collection and rollouts.
         threads: torch threads of every training run (default: the trainer's).
         report_only: rewrite the report from the cells recorded with it (``REPORT/cells``), for the

@@ -141,7 +141,7 @@ def _training(g: Any, out: Path) -> list[str]:
     lines = []
     from raea.eval.reproduce.generalist_presets import KIND
 
-    for kind in dict.fromkeys(KIND.values()):
+    for kind in dict.fromkeys(KIND[m] for m in g.preset.methods if m in KIND):  # the methods' networks
         for seed in g.preset.train_seeds:
             path = network_record(out, kind, seed)
             if not path.is_file():
