@@ -44,6 +44,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         "gen-state-anchor",
         "gen-state-interp",
         "gen-state-ft",
+        "gen-state-ft-anchor",
         "bc-state",
         "play-state",
     )
@@ -58,7 +59,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         gen["num_demos"] == 2 and gen["memory_tasks"] == ["reach-left"] and gen["retrieval_scope"] == "task"
     )
     cells = list((report / "cells").rglob("*.json"))
-    assert len(cells) == 2 * 20 + 1 + 2  # 20 methods at each N, zero-shot MT-BC once, expert and random
+    assert len(cells) == 2 * 21 + 1 + 2  # 21 methods at each N, zero-shot MT-BC once, expert and random
     interp = json.loads((work / "runs" / "gen-interp" / "reach-left-2-seed0" / "config.json").read_text())
     assert interp["generator"]["anchor_lambda"] > 0 and interp["init"]["path"].endswith("gen-interp/seed0")
     blind_kinds = (
@@ -114,6 +115,12 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     ft = json.loads((work / "runs" / "gen-state-ft" / "reach-left-2-seed0" / "config.json").read_text())
     assert ft["init"]["path"].endswith("gen-state/seed0") and ft["train"]["steps"] == 2
     assert ft["train"]["instruction_dropout"] == 1.0 and not ft["generator"]["use_instruction"]
+    # gen-state-ft-anchor: the same weights, anchored at inference
+    ft_anchor = json.loads(
+        (work / "runs" / "gen-state-ft-anchor" / "reach-left-2-seed0" / "config.json").read_text()
+    )
+    assert ft_anchor["anchor"] == 3.4 and ft.get("anchor") is None
+    assert ft_anchor["files"] == ft["files"] and ft_anchor["method"] == "gen-state-ft-anchor"
     precision = [
         r["retrieval_precision"]
         for p in cells

@@ -22,7 +22,8 @@ then every method rolls out from the same starts:
   per-task RAEA retrieving from the training tasks' bank (the paper's rule);
 - ``play``: retrieve-and-play, the nearest fragment of the task's memory played (deterministic: one seed);
 - the ``-state`` methods: the same on the simulator state in place of the cameras (REGENT's input), with
-  a bank of the state view; ``gen-state`` sees REGENT's inputs, and ``gen-state-ft`` is it fine-tuned.
+  a bank of the state view; ``gen-state`` sees REGENT's inputs, ``gen-state-ft`` is it fine-tuned, and
+  ``gen-state-ft-anchor`` is that fine-tuned run (its weights copied) anchored at inference.
 
 Settings are chosen on training-task validation (``--val-demos`` of the generalist, and tasks left out of
 it), never on the evaluation starts. Every stage resumes and skips finished work; runs go seed-major
@@ -43,6 +44,7 @@ from typing import Any
 
 from raea.errors import UserError, suggest
 from raea.eval.reproduce.generalist_presets import (
+    ANCHORED,
     BLIND,
     FEW,
     KIND,
@@ -110,6 +112,9 @@ class Generalist:
     def generalist(self, kind: str, seed: int) -> Path:
         return self.work / kind / f"seed{seed}"
 
+    def job(self, method: str, task: str, demos: int, seed: int) -> Job:
+        return Job(method, task, demos, seed, self.work / "runs" / method / f"{task}-{demos}-seed{seed}")
+
     def jobs(self, seed: int) -> list[Job]:
         """Every run of training seed ``seed``, N-major."""
         out = []
@@ -117,14 +122,9 @@ class Generalist:
             for m in self.preset.methods:
                 if m == "mtbc" or (m.startswith("play") and seed != self.preset.train_seeds[0]):
                     continue
-                out += [
-                    Job(m, t, n, seed, self.work / "runs" / m / f"{t}-{n}-seed{seed}") for t in self.heldout
-                ]
+                out += [self.job(m, t, n, seed) for t in self.heldout]
         if "mtbc" in self.preset.methods:
-            out += [
-                Job("mtbc", t, 0, seed, self.work / "runs" / "mtbc" / f"{t}-0-seed{seed}")
-                for t in self.heldout
-            ]
+            out += [self.job("mtbc", t, 0, seed) for t in self.heldout]
         return out
 
 
@@ -272,7 +272,9 @@ def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
     }
     _log(f"{m} {job.task} N={job.demos} seed {job.seed}")
     state = on_state(m)
-    if m in ("play", "play-state"):
+    if m in ANCHORED:
+        _anchored_copy(g, job, threads)
+    elif m in ("play", "play-state"):
         from raea.baselines.play import build_play
 
         build_play(g.bank(job.demos, state), demos, job.run, scope="task", seed=job.seed)
@@ -324,18 +326,40 @@ def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
     (job.run / DONE).write_text(_now())
 
 
+def _anchored_copy(g: Generalist, job: Job, threads: int | None) -> None:
+    """An :data:`ANCHORED` method's run: its base method's run of the same job (made first if it is not
+    done), the weights copied and the output anchored at inference."""
+    from raea.run import read_run_config, write_run_config
+
+    base = g.job(ANCHORED[job.method], job.task, job.demos, job.seed)
+    make_run(g, base, threads)
+    if job.run.exists():  # a copy cut off before its marker
+        shutil.rmtree(job.run)
+    job.run.mkdir(parents=True)
+    for name in (
+        p.name for p in base.run.iterdir() if p.is_file() and p.name.endswith((".safetensors", ".json"))
+    ):
+        shutil.copy2(base.run / name, job.run / name)
+    write_run_config(job.run, read_run_config(base.run).with_updates(anchor=g.preset.state_interp))
+
+
 def make_runs(g: Generalist, jobs: Sequence[Job], threads: int | None = None) -> None:
     """:func:`make_run` for every job not done, ``g.workers`` at a time (spawned processes, one thread
     each unless ``threads`` says otherwise: two small training runs fill two cores better than one run on
-    two threads). A failed run stops the comparison after the others end."""
+    two threads). A failed run stops the comparison after the others end. The :data:`ANCHORED` methods'
+    copies come after every other run, so that no copy races the run it copies."""
     pending = [j for j in jobs if not (j.run / DONE).exists()]
-    if g.workers <= 1 or len(pending) <= 1:
-        for job in pending:
-            make_run(g, job, threads)
-        return
-    from raea.eval.reproduce.stages import in_pool
+    for phase in (
+        [j for j in pending if j.method not in ANCHORED],
+        [j for j in pending if j.method in ANCHORED],
+    ):
+        if g.workers <= 1 or len(phase) <= 1:
+            for job in phase:
+                make_run(g, job, threads)
+            continue
+        from raea.eval.reproduce.stages import in_pool
 
-    in_pool(make_run, [(g, job, threads or 1) for job in pending], g.workers)
+        in_pool(make_run, [(g, job, threads or 1) for job in phase], g.workers)
 
 
 def _label(job: Job) -> None:

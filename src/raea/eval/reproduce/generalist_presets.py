@@ -41,6 +41,7 @@ METHODS: dict[str, str] = {
     "gen-state-anchor": "gen-state with REGENT's output anchoring at inference",
     "gen-state-interp": "gen-state trained with REGENT's interpolation (REGENT's own recipe)",
     "gen-state-ft": "gen-state fine-tuned on the N demos (as gen-ft)",
+    "gen-state-ft-anchor": "gen-state-ft with REGENT's output anchoring at inference (the same weights)",
     "bc-state": "per-task BC on the N demos' states",
     "play-state": "retrieve-and-play by the state's distance (REGENT's 1-nearest-neighbour baseline)",
 }
@@ -64,8 +65,13 @@ KIND: dict[str, str] = {
     "gen-state-anchor": "gen-state",
     "gen-state-interp": "gen-state-interp",
     "gen-state-ft": "gen-state",
+    "gen-state-ft-anchor": "gen-state",
 }
 """Method -> the generalist network it runs (trained once per seed under ``WORK/KIND/seedS``)."""
+
+ANCHORED: dict[str, str] = {"gen-state-ft-anchor": "gen-state-ft"}
+"""Method -> the method whose run it is, anchored at inference (lambda ``state_interp``): it copies that
+run's weights rather than training them again, so the two differ by the anchoring alone."""
 
 BLIND: dict[str, Any] = {"observation": "none", "instruction_dropout": 1.0, "fragment_tokens": "status"}
 """``gen-blind``'s ``raea train`` options on top of the generalist's: the images make only the retrieval
@@ -121,8 +127,8 @@ class GeneralistPreset:
             default 16, which a many-task training run pays for at every step).
         anchor: the anchoring lambda of ``gen-anchor``.
         interp: the interpolation lambda ``gen-interp`` is trained with.
-        state_interp: the lambda of ``gen-state-interp`` (trained in) and ``gen-state-anchor`` (at
-            inference).
+        state_interp: the lambda of ``gen-state-interp`` (trained in), and of ``gen-state-anchor`` and
+            ``gen-state-ft-anchor`` (at inference).
         return_steps: steps of the episode return (REGENT's 100-step Meta-World episodes).
         max_steps: rollout step limit (``None`` = the suite's).
         videos: rollout videos per cell.
