@@ -1,4 +1,4 @@
-"""Cell files: atomic round trip, reuse only with identical parameters."""
+"""Cell files: atomic round trip, reuse only with identical parameters (or more rollouts: grown)."""
 
 import json
 
@@ -10,6 +10,7 @@ from raea.eval.cells import (
     CellResult,
     RolloutRecord,
     cell_path,
+    kept_rollouts,
     load_cell,
     load_cells,
     save_cell,
@@ -87,3 +88,20 @@ def test_bad_params_and_keys():
         CellParams(1, (0, 0), "x", 500, (), 64)
     with pytest.raises(ValueError, match="demos"):
         CellKey("metaworld", "t", -1, 0, "m")
+
+
+def test_a_cell_asked_for_more_rollouts_keeps_its_own_and_nothing_else_does(tmp_path):
+    save_cell(tmp_path, _result())
+    more = CellParams(3, (0, 1), "abc", 500, ("corner",), 64)
+    assert kept_rollouts(tmp_path, KEY, more) == _result().rollouts
+    assert kept_rollouts(tmp_path, KEY, PARAMS) == ()  # the same size: reused whole, nothing to grow
+    for other in (
+        CellParams(1, (0, 1), "abc", 500, ("corner",), 64),  # fewer
+        CellParams(3, (0, 2), "abc", 500, ("corner",), 64),  # other evaluation seeds
+        CellParams(3, (0, 1), "def", 500, ("corner",), 64),  # another policy
+        CellParams(3, (0, 1), "abc", 200, ("corner",), 64),  # another step limit
+    ):
+        assert kept_rollouts(tmp_path, KEY, other) == (), other
+    assert kept_rollouts(tmp_path, CellKey("metaworld", "drawer-open-v3", 10, 2, "mlp"), more) == ()
+    cell_path(tmp_path, KEY).write_text("{not json")
+    assert kept_rollouts(tmp_path, KEY, more) == ()

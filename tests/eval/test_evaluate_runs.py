@@ -117,3 +117,13 @@ def test_bad_arguments_are_named(tmp_path, expert_run):
     with pytest.raises(UserError, match="'lazy'"):
         evaluate_runs([(expert_run, [TASK])], out=tmp_path / "o", workers=1, render="sometimes", **KW)
     assert not (tmp_path / "o").exists()
+
+
+def test_a_cell_grown_to_more_rollouts_runs_only_the_new_starts(tmp_path, random_run):
+    out = tmp_path / "out"
+    small = evaluate_runs([(random_run, [TASK])], out=out, workers=1, **KW)
+    grown = evaluate_runs([(random_run, [TASK])], out=out, workers=1, **{**KW, "rollouts": 3})
+    assert (grown.executed_rollouts, grown.reused_cells) == (1, 0)
+    assert grown.cells[0].rollouts[:2] == small.cells[0].rollouts  # kept, not rerun
+    fresh = evaluate_runs([(random_run, [TASK])], out=tmp_path / "fresh", workers=1, **{**KW, "rollouts": 3})
+    assert _strip(grown.cells) == _strip(fresh.cells)  # the same cell as one run from scratch

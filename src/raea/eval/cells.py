@@ -3,7 +3,9 @@
 The paper's protocol is a grid (5 tasks x {10, 25} demos x 5 training seeds x methods, each cell >= 30
 rollouts). Each finished cell is written atomically, so an interrupted evaluation resumes by skipping the
 cells already on disk. A cell file is reused only when its parameters (rollouts, evaluation seeds, policy
-checksum, step limit, cameras, image size) equal the requested ones; otherwise it is recomputed.
+checksum, step limit, cameras, image size) equal the requested ones; otherwise it is recomputed, except
+that a cell asked for more rollouts than it holds, and differing in nothing else, keeps its rollouts and
+runs only the new starts (:func:`kept_rollouts`).
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from __future__ import annotations
 import json
 import re
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -266,6 +268,26 @@ def load_cell(out: str | Path, key: CellKey, params: CellParams) -> tuple[CellRe
             f"unreadable: {path}: {stored.n} rollouts stored, expected {params.rollouts * len(params.seeds)}",
         )
     return stored, "reused"
+
+
+def kept_rollouts(out: str | Path, key: CellKey, params: CellParams) -> tuple[RolloutRecord, ...]:
+    """The stored rollouts of cell ``key`` that a larger cell of ``params`` keeps: all of them when the
+    stored cell is complete and differs from ``params`` only by fewer rollouts per evaluation seed (rollout
+    ``r`` of seed ``s`` starts from the same environment seed whatever the cell's size); otherwise none."""
+    path = cell_path(out, key)
+    try:
+        stored = CellResult.from_dict(json.loads(path.read_text()))
+    except (OSError, ValueError, KeyError, TypeError):
+        return ()
+    complete = stored.n == stored.params.rollouts * len(stored.params.seeds)
+    if (
+        stored.key != key
+        or replace(stored.params, rollouts=params.rollouts) != params
+        or stored.params.rollouts >= params.rollouts
+        or not complete
+    ):
+        return ()
+    return stored.rollouts
 
 
 def load_cells(out: str | Path) -> list[CellResult]:

@@ -22,7 +22,15 @@ from pathlib import Path
 from typing import Any
 
 from raea.errors import UserError
-from raea.eval.cells import CellKey, CellParams, CellResult, RolloutRecord, load_cell, save_cell
+from raea.eval.cells import (
+    CellKey,
+    CellParams,
+    CellResult,
+    RolloutRecord,
+    kept_rollouts,
+    load_cell,
+    save_cell,
+)
 from raea.eval.leakage import check_leakage
 from raea.eval.pool import RENDER_MODES, RolloutJob, execute, run_episode
 from raea.run import RunConfig, check_run, policy_checksum, read_run_config
@@ -149,8 +157,9 @@ def evaluate_runs(
     """Evaluates several policy runs, each on its tasks, in one process pool; one cell per (run, task).
 
     Every run is planned first (config, checksum, leakage guard, cells already on disk with the same
-    parameters are reused), then all remaining rollouts go to one pool, grouped by run. A cell is saved as
-    soon as its last rollout arrives, so an interrupted evaluation resumes from the finished cells.
+    parameters are reused; a stored cell of fewer rollouts, the same otherwise, keeps them and runs only the
+    new starts), then all remaining rollouts go to one pool, grouped by run. A cell is saved as soon as its
+    last rollout arrives, so an interrupted evaluation resumes from the finished cells.
 
     Args:
         runs: ``(RUN directory, tasks)`` pairs.
@@ -196,16 +205,21 @@ def evaluate_runs(
     )
     done: dict[CellKey, CellResult] = {}
     jobs: list[RolloutJob] = []
+    pending: dict[CellKey, list[RolloutRecord]] = defaultdict(list)
     for key, plan in owner.items():
         stored, why = load_cell(out, key, plan.params)
         if stored is not None:
             done[key] = stored
             continue
-        if why != "missing":
+        kept = kept_rollouts(out, key, plan.params)
+        if kept:  # a cell grown: its rollouts kept, only the new starts run
+            print(f"[eval] growing {key.task}/{key.stem}: {len(kept)} rollouts kept", file=sys.stderr)
+            pending[key] = list(kept)
+        elif why != "missing":
             print(f"[eval] recomputing {key.task}/{key.stem}: {why}", file=sys.stderr)
-        jobs += _jobs_for(plan, key, out, videos)
+        have = {(r.seed_index, r.rollout_index) for r in kept}
+        jobs += [j for j in _jobs_for(plan, key, out, videos) if (j.seed_index, j.rollout_index) not in have]
     reused = len(done)
-    pending: dict[CellKey, list[RolloutRecord]] = defaultdict(list)
     expected = rollouts * len(tuple(seeds))
     finished = (
         execute(jobs, max_steps, render == "lazy", min(workers, len(jobs)), progress, device)
