@@ -121,6 +121,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     )
     assert ft_anchor["anchor"] == 3.4 and ft.get("anchor") is None
     assert ft_anchor["files"] == ft["files"] and ft_anchor["method"] == "gen-state-ft-anchor"
+    assert "gen-state-ft-anchor vs gen-state-ft" in text.replace("`", "")  # the anchoring's effect alone
     precision = [
         r["retrieval_precision"]
         for p in cells
