@@ -1,4 +1,4 @@
-"""The harness in the real simulator: known answers (expert ~100%, random 0%), resume, recompute, videos."""
+"""The harness in the real simulator: known answers (expert ~100%, random 0%), resume, grow, recompute, videos."""
 
 import json
 
@@ -53,7 +53,7 @@ def test_expert_succeeds_and_random_fails(tmp_path, expert_run, random_run):
     assert all(r.steps == 500 for r in cell.rollouts)
 
 
-def test_resume_skips_finished_cells_and_recomputes_changed_ones(tmp_path, expert_run):
+def test_resume_skips_finished_cells_grows_larger_ones_and_recomputes_changed_ones(tmp_path, expert_run):
     out = tmp_path / "out"
     kw = dict(out=out, seeds=[0], videos=0, workers=1, progress=False)
     first = evaluate_policy(expert_run, [TASK], rollouts=2, **kw)
@@ -65,8 +65,13 @@ def test_resume_skips_finished_cells_and_recomputes_changed_ones(tmp_path, exper
         again = evaluate_policy(expert_run, [TASK], rollouts=2, **kw)
     assert (again.executed_rollouts, again.reused_cells) == (0, 1)
     assert again.cells[0].rollouts == first.cells[0].rollouts
-    more = evaluate_policy(expert_run, [TASK], rollouts=3, **kw)  # rollouts changed
-    assert (more.executed_rollouts, more.reused_cells) == (3, 0)
+    more = evaluate_policy(expert_run, [TASK], rollouts=3, **kw)  # more rollouts: the cell grows
+    assert (more.executed_rollouts, more.reused_cells) == (1, 0)
+    assert more.cells[0].rollouts[:2] == first.cells[0].rollouts
+    fewer = evaluate_policy(expert_run, [TASK], rollouts=1, **kw)
+    assert (fewer.executed_rollouts, fewer.reused_cells) == (1, 0)  # fewer rollouts: recomputed
+    more = evaluate_policy(expert_run, [TASK], rollouts=3, **kw)  # from the cell of 1: grown again
+    assert more.executed_rollouts == 2
     cfg = json.loads((expert_run / "config.json").read_text())
     (expert_run / "config.json").write_text(
         json.dumps({**cfg, "note": "retrained"})
