@@ -45,6 +45,8 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         "gen-state-interp",
         "gen-state-ft",
         "gen-state-ft-anchor",
+        "gen-state-ft-long",
+        "gen-state-ft-long-anchor",
         "bc-state",
         "play-state",
     )
@@ -59,7 +61,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         gen["num_demos"] == 2 and gen["memory_tasks"] == ["reach-left"] and gen["retrieval_scope"] == "task"
     )
     cells = list((report / "cells").rglob("*.json"))
-    assert len(cells) == 2 * 21 + 1 + 2  # 21 methods at each N, zero-shot MT-BC once, expert and random
+    assert len(cells) == 2 * 23 + 1 + 2  # 23 methods at each N, zero-shot MT-BC once, expert and random
     interp = json.loads((work / "runs" / "gen-interp" / "reach-left-2-seed0" / "config.json").read_text())
     assert interp["generator"]["anchor_lambda"] > 0 and interp["init"]["path"].endswith("gen-interp/seed0")
     blind_kinds = (
@@ -122,6 +124,17 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     assert ft_anchor["anchor"] == 3.4 and ft.get("anchor") is None
     assert ft_anchor["files"] == ft["files"] and ft_anchor["method"] == "gen-state-ft-anchor"
     assert "gen-state-ft-anchor vs gen-state-ft" in text.replace("`", "")  # the anchoring's effect alone
+    # gen-state-ft-long: the same fine-tune for per-task BC's steps (3 in the smoke preset, not 2)
+    long = json.loads(
+        (work / "runs" / "gen-state-ft-long" / "reach-left-2-seed0" / "config.json").read_text()
+    )
+    assert long["init"]["path"].endswith("gen-state/seed0") and long["train"]["steps"] == 3
+    long_anchor = json.loads(
+        (work / "runs" / "gen-state-ft-long-anchor" / "reach-left-2-seed0" / "config.json").read_text()
+    )
+    assert long_anchor["anchor"] == 3.4 and long_anchor["files"] == long["files"]
+    assert "gen-state-ft-long vs gen-state-ft" in text.replace("`", "")
+    assert "gen-state-ft-long-anchor vs gen-state-ft-long" in text.replace("`", "")
     precision = [
         r["retrieval_precision"]
         for p in cells

@@ -22,8 +22,9 @@ then every method rolls out from the same starts:
   per-task RAEA retrieving from the training tasks' bank (the paper's rule);
 - ``play``: retrieve-and-play, the nearest fragment of the task's memory played (deterministic: one seed);
 - the ``-state`` methods: the same on the simulator state in place of the cameras (REGENT's input), with
-  a bank of the state view; ``gen-state`` sees REGENT's inputs, ``gen-state-ft`` is it fine-tuned, and
-  ``gen-state-ft-anchor`` is that fine-tuned run (its weights copied) anchored at inference.
+  a bank of the state view; ``gen-state`` sees REGENT's inputs, ``gen-state-ft`` is it fine-tuned,
+  ``gen-state-ft-long`` the same for as many steps as per-task BC trains, and the ``-anchor`` methods are
+  those fine-tuned runs (their weights copied) anchored at inference.
 
 Settings are chosen on training-task validation (``--val-demos`` of the generalist, and tasks left out of
 it), never on the evaluation starts. Every stage resumes and skips finished work; runs go seed-major
@@ -48,6 +49,7 @@ from raea.eval.reproduce.generalist_presets import (
     BLIND,
     FEW,
     KIND,
+    LONG_FINE_TUNE,
     METHODS,
     RELATIVE,
     SEES_STATE,
@@ -58,7 +60,7 @@ from raea.eval.reproduce.generalist_presets import (
 from raea.sim.base import SuiteSpec, get_suite
 
 DONE = ".done"
-FINE_TUNED = ("gen-ft", "gen-state-ft", "mtbc-ft", "mtbc")
+FINE_TUNED = ("gen-ft", "gen-state-ft", "gen-state-ft-long", "mtbc-ft", "mtbc")
 """The methods that start from a generalist network and train it on the N demos (``mtbc``: zero steps,
 no memory)."""
 
@@ -295,7 +297,7 @@ def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
         run_training(cmd)
     elif m in FINE_TUNED:
         kind = KIND[m]
-        steps = 0 if m == "mtbc" else p.ft_steps
+        steps = 0 if m == "mtbc" else p.task_steps if m in LONG_FINE_TUNE else p.ft_steps
         # the instruction is dropped as often as in the network's own training (gen-state: always)
         dropout = SEES_STATE["instruction_dropout"] if state else p.gen.get("instruction_dropout", 0.0)
         options = {} if kind == "mtbc" else {"instruction_dropout": dropout}

@@ -42,6 +42,8 @@ METHODS: dict[str, str] = {
     "gen-state-interp": "gen-state trained with REGENT's interpolation (REGENT's own recipe)",
     "gen-state-ft": "gen-state fine-tuned on the N demos (as gen-ft)",
     "gen-state-ft-anchor": "gen-state-ft with REGENT's output anchoring at inference (the same weights)",
+    "gen-state-ft-long": "gen-state fine-tuned on the N demos for as many steps as per-task BC trains",
+    "gen-state-ft-long-anchor": "gen-state-ft-long anchored at inference (as gen-state-ft-anchor)",
     "bc-state": "per-task BC on the N demos' states",
     "play-state": "retrieve-and-play by the state's distance (REGENT's 1-nearest-neighbour baseline)",
 }
@@ -66,12 +68,23 @@ KIND: dict[str, str] = {
     "gen-state-interp": "gen-state-interp",
     "gen-state-ft": "gen-state",
     "gen-state-ft-anchor": "gen-state",
+    "gen-state-ft-long": "gen-state",
+    "gen-state-ft-long-anchor": "gen-state",
 }
 """Method -> the generalist network it runs (trained once per seed under ``WORK/KIND/seedS``)."""
 
-ANCHORED: dict[str, str] = {"gen-state-ft-anchor": "gen-state-ft"}
+ANCHORED: dict[str, str] = {
+    "gen-state-ft-anchor": "gen-state-ft",
+    "gen-state-ft-long-anchor": "gen-state-ft-long",
+}
 """Method -> the method whose run it is, anchored at inference (lambda ``state_interp``): it copies that
 run's weights rather than training them again, so the two differ by the anchoring alone."""
+
+LONG_FINE_TUNE = ("gen-state-ft-long",)
+"""The fine-tuned methods that train ``task_steps`` steps (per-task BC's budget) rather than ``ft_steps``."""
+
+VARIANT_OF: dict[str, str] = {**ANCHORED, "gen-state-ft-long": "gen-state-ft"}
+"""Method -> the method it differs from by one change; the report pairs the two, from the same starts."""
 
 BLIND: dict[str, Any] = {"observation": "none", "instruction_dropout": 1.0, "fragment_tokens": "status"}
 """``gen-blind``'s ``raea train`` options on top of the generalist's: the images make only the retrieval
@@ -122,13 +135,13 @@ class GeneralistPreset:
         methods: the methods compared (keys of :data:`METHODS`).
         gen: ``raea train`` options of the generalist and of multi-task BC (which adds ``k=0``).
         gen_steps: the generalist's training steps; ft_steps, ft_lr: the brief fine-tune's.
-        task_steps: per-task BC / RAEA training steps.
+        task_steps: per-task BC / RAEA training steps (and the :data:`LONG_FINE_TUNE` methods').
         fragment_length, stride: the bank's fragments (8 steps every 4: half the retrieved tokens of the
             default 16, which a many-task training run pays for at every step).
         anchor: the anchoring lambda of ``gen-anchor``.
         interp: the interpolation lambda ``gen-interp`` is trained with.
         state_interp: the lambda of ``gen-state-interp`` (trained in), and of ``gen-state-anchor`` and
-            ``gen-state-ft-anchor`` (at inference).
+            the :data:`ANCHORED` methods (at inference).
         return_steps: steps of the episode return (REGENT's 100-step Meta-World episodes).
         max_steps: rollout step limit (``None`` = the suite's).
         videos: rollout videos per cell.
@@ -208,7 +221,7 @@ PRESETS: dict[str, GeneralistPreset] = {
         gen={**GENERALIST, "d_model": 32, "layers": 1, "batch_size": 8, "checkpoint_every": 10},
         gen_steps=4,
         ft_steps=2,
-        task_steps=2,
+        task_steps=3,
         return_steps=5,
         videos=0,
     ),

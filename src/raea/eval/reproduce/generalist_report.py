@@ -188,7 +188,7 @@ def write_report(
 
     ``rewritten``: the cells were recorded earlier (``--report-only``), perhaps on another machine: the
     header gives when they were measured rather than naming this machine."""
-    from raea.eval.reproduce.generalist_presets import ANCHORED, METHODS, on_state
+    from raea.eval.reproduce.generalist_presets import METHODS, VARIANT_OF, on_state
 
     out.mkdir(parents=True, exist_ok=True)
     p, demos = g.preset, list(g.preset.demos)
@@ -224,8 +224,8 @@ def write_report(
         lines.append(f"| {m} | " + " | ".join(_rate(_cells_at(cells, m, n)) for n in demos) + " |")
     lines += [
         "",
-        "Paired against per-task BC on the same N demos, from the same starts (an anchored run also against "
-        "the same run unanchored):",
+        "Paired against per-task BC on the same N demos, from the same starts (a variant also against the "
+        "method it changes, e.g. an anchored run against the same run unanchored):",
         "",
     ]
     by_start = _by_start(cells, demos, seeds)
@@ -233,7 +233,7 @@ def write_report(
         for m in methods:
             # every method against BC on images; a method of the state view against BC on states too
             bases = ("bc", "bc-state") if on_state(m) else ("bc",)
-            for base in (*bases, ANCHORED[m]) if m in ANCHORED else bases:
+            for base in (*bases, VARIANT_OF[m]) if m in VARIANT_OF else bases:
                 c = compare(by_start, m, base, n) if m != base else None
                 if c is not None:
                     lines.append(f"- N = {n}: {format_comparison(c)}")
