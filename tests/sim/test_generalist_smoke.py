@@ -29,6 +29,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         "gen-instr",
         "gen-anchor",
         "gen-ft",
+        "gen-ft-anchor",
         "gen-interp",
         "gen-blind",
         "gen-rel",
@@ -61,7 +62,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         gen["num_demos"] == 2 and gen["memory_tasks"] == ["reach-left"] and gen["retrieval_scope"] == "task"
     )
     cells = list((report / "cells").rglob("*.json"))
-    assert len(cells) == 2 * 23 + 1 + 2  # 23 methods at each N, zero-shot MT-BC once, expert and random
+    assert len(cells) == 2 * 24 + 1 + 2  # 24 methods at each N, zero-shot MT-BC once, expert and random
     interp = json.loads((work / "runs" / "gen-interp" / "reach-left-2-seed0" / "config.json").read_text())
     assert interp["generator"]["anchor_lambda"] > 0 and interp["init"]["path"].endswith("gen-interp/seed0")
     blind_kinds = (
@@ -135,6 +136,13 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     assert long_anchor["anchor"] == 3.4 and long_anchor["files"] == long["files"]
     assert "gen-state-ft-long vs gen-state-ft" in text.replace("`", "")
     assert "gen-state-ft-long-anchor vs gen-state-ft-long" in text.replace("`", "")
+    # gen-ft-anchor: gen-ft's weights, anchored with the image view's lambda (gen-interp's)
+    gen_ft = json.loads((work / "runs" / "gen-ft" / "reach-left-2-seed0" / "config.json").read_text())
+    gen_ft_anchor = json.loads(
+        (work / "runs" / "gen-ft-anchor" / "reach-left-2-seed0" / "config.json").read_text()
+    )
+    assert gen_ft_anchor["anchor"] == 1.5 and gen_ft_anchor["files"] == gen_ft["files"]
+    assert "gen-ft-anchor vs gen-ft" in text.replace("`", "")
     precision = [
         r["retrieval_precision"]
         for p in cells

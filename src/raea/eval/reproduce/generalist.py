@@ -330,7 +330,8 @@ def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
 
 def _anchored_copy(g: Generalist, job: Job, threads: int | None) -> None:
     """An :data:`ANCHORED` method's run: its base method's run of the same job (made first if it is not
-    done), the weights copied and the output anchored at inference."""
+    done), the weights copied and the output anchored at inference with its view's interpolation
+    lambda (the rule that chose it is the same for images and states)."""
     from raea.run import read_run_config, write_run_config
 
     base = g.job(ANCHORED[job.method], job.task, job.demos, job.seed)
@@ -342,7 +343,8 @@ def _anchored_copy(g: Generalist, job: Job, threads: int | None) -> None:
         p.name for p in base.run.iterdir() if p.is_file() and p.name.endswith((".safetensors", ".json"))
     ):
         shutil.copy2(base.run / name, job.run / name)
-    write_run_config(job.run, read_run_config(base.run).with_updates(anchor=g.preset.state_interp))
+    anchor = g.preset.state_interp if on_state(job.method) else g.preset.interp
+    write_run_config(job.run, read_run_config(base.run).with_updates(anchor=anchor))
 
 
 def make_runs(g: Generalist, jobs: Sequence[Job], threads: int | None = None) -> None:

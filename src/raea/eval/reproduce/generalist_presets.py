@@ -13,6 +13,7 @@ METHODS: dict[str, str] = {
     "gen-instr": "the same, retrieval restricted to the task inferred from the instruction",
     "gen-anchor": "gen with REGENT's output anchoring",
     "gen-ft": "the generalist fine-tuned on the N demos",
+    "gen-ft-anchor": "gen-ft with REGENT's output anchoring at inference (the same weights)",
     "gen-interp": (
         "the generalist trained with REGENT's interpolation (its output mixed with the nearest retrieved "
         "fragment's actions, the loss on the mix), the N demos in its memory, zero gradient steps"
@@ -55,6 +56,7 @@ KIND: dict[str, str] = {
     "gen-instr": "gen",
     "gen-anchor": "gen",
     "gen-ft": "gen",
+    "gen-ft-anchor": "gen",
     "gen-interp": "gen-interp",
     "gen-blind": "gen-blind",
     "gen-rel": "gen-rel",
@@ -74,11 +76,13 @@ KIND: dict[str, str] = {
 """Method -> the generalist network it runs (trained once per seed under ``WORK/KIND/seedS``)."""
 
 ANCHORED: dict[str, str] = {
+    "gen-ft-anchor": "gen-ft",
     "gen-state-ft-anchor": "gen-state-ft",
     "gen-state-ft-long-anchor": "gen-state-ft-long",
 }
-"""Method -> the method whose run it is, anchored at inference (lambda ``state_interp``): it copies that
-run's weights rather than training them again, so the two differ by the anchoring alone."""
+"""Method -> the method whose run it is, anchored at inference (lambda: its view's interpolation lambda,
+``state_interp`` or ``interp``): it copies that run's weights rather than training them again, so the two
+differ by the anchoring alone."""
 
 LONG_FINE_TUNE = ("gen-state-ft-long",)
 """The fine-tuned methods that train ``task_steps`` steps (per-task BC's budget) rather than ``ft_steps``."""
@@ -139,9 +143,10 @@ class GeneralistPreset:
         fragment_length, stride: the bank's fragments (8 steps every 4: half the retrieved tokens of the
             default 16, which a many-task training run pays for at every step).
         anchor: the anchoring lambda of ``gen-anchor``.
-        interp: the interpolation lambda ``gen-interp`` is trained with.
+        interp: the interpolation lambda ``gen-interp`` is trained with, and the image
+            :data:`ANCHORED` methods' (at inference).
         state_interp: the lambda of ``gen-state-interp`` (trained in), and of ``gen-state-anchor`` and
-            the :data:`ANCHORED` methods (at inference).
+            the state :data:`ANCHORED` methods (at inference).
         return_steps: steps of the episode return (REGENT's 100-step Meta-World episodes).
         max_steps: rollout step limit (``None`` = the suite's).
         videos: rollout videos per cell.
