@@ -15,7 +15,8 @@ then every method rolls out from the same starts:
   without their instruction and observation vectors), ``gen-rel``: the same, each fragment showing its
   observation minus the current one, and ``gen-few``: ``gen-rel`` trained with a memory of 1-5 demos per
   episode, as small as a new task's (``gen-few-interp``: with the interpolation trained in);
-- ``gen-ft``: the generalist briefly fine-tuned on the N demos;
+- ``gen-ft``: the generalist briefly fine-tuned on the N demos; ``gen-ft-anchor``: that run (its weights
+  copied) anchored at inference;
 - ``mtbc``: multi-task BC, zero-shot (it never saw the demos; evaluated once, N = 0); ``mtbc-ft``:
   fine-tuned on the N demos;
 - ``bc``: per-task BC on the N demos (the retrieval-off network of ``raea reproduce``); ``raea``:
