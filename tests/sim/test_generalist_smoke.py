@@ -48,7 +48,11 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         "gen-state-ft-anchor",
         "gen-state-ft-long",
         "gen-state-ft-long-anchor",
+        "mtbc-state",
+        "mtbc-state-ft",
+        "mtbc-state-ft-anchor",
         "bc-state",
+        "bc-state-anchor",
         "play-state",
     )
     for method in methods:
@@ -62,7 +66,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         gen["num_demos"] == 2 and gen["memory_tasks"] == ["reach-left"] and gen["retrieval_scope"] == "task"
     )
     cells = list((report / "cells").rglob("*.json"))
-    assert len(cells) == 2 * 24 + 1 + 2  # 24 methods at each N, zero-shot MT-BC once, expert and random
+    assert len(cells) == 2 * 27 + 2 + 2  # 27 methods at each N, zero-shot MT-BC (two views) once, references
     interp = json.loads((work / "runs" / "gen-interp" / "reach-left-2-seed0" / "config.json").read_text())
     assert interp["generator"]["anchor_lambda"] > 0 and interp["init"]["path"].endswith("gen-interp/seed0")
     blind_kinds = (
@@ -90,6 +94,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
             "gen-few",
             "gen-few-interp",
             "mtbc",
+            "mtbc-state",
             "gen-rel-state",
             "gen-state",
             "gen-state-interp",
@@ -99,9 +104,23 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     state_bank = json.loads((work / "banks" / "train-state+heldout-2" / "manifest.json").read_text())
     assert state_bank["cameras"] == ["state"] and "state" in state_bank["encoder"]["encoders"]
     for method in (m for m in methods if on_state(m)):
-        run = json.loads((work / "runs" / method / "reach-left-2-seed0" / "config.json").read_text())
+        n = 0 if method == "mtbc-state" else 2  # zero-shot: never saw the demos
+        run = json.loads((work / "runs" / method / f"reach-left-{n}-seed0" / "config.json").read_text())
         assert run["cameras"] == ["state"], method
-        assert (run.get("bank_path") or "").endswith("train-state+heldout-2") == (method != "bc-state")
+        reads = method not in ("bc-state", "mtbc-state", "mtbc-state-ft")  # retrieves, or is anchored
+        assert (run.get("bank_path") or "").endswith("train-state+heldout-2") == reads, method
+    # a retrieval-off network anchored to the task's memory: the same weights, the memory for the anchor
+    for base in ("bc-state", "mtbc-state-ft"):
+        plain = json.loads((work / "runs" / base / "reach-left-2-seed0" / "config.json").read_text())
+        anchored = json.loads(
+            (work / "runs" / f"{base}-anchor" / "reach-left-2-seed0" / "config.json").read_text()
+        )
+        assert anchored["files"] == plain["files"] and anchored["generator"]["k"] == 0
+        assert anchored["anchor"] == 3.4 and anchored["retrieval_scope"] == "task"
+        assert anchored["memory_tasks"] == ["reach-left"] and plain.get("anchor") is None
+        assert f"{base}-anchor vs {base}" in text.replace("`", "")
+    mtbc_ft = json.loads((work / "runs" / "mtbc-state-ft" / "reach-left-2-seed0" / "config.json").read_text())
+    assert mtbc_ft["init"]["path"].endswith("mtbc-state/seed0") and mtbc_ft["generator"]["use_instruction"]
     sees = json.loads((work / "runs" / "gen-state" / "reach-left-2-seed0" / "config.json").read_text())[
         "generator"
     ]

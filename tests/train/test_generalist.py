@@ -226,6 +226,31 @@ def test_anchor_training_is_trained_in_and_kept_at_inference(world, tmp_path) ->
         train_cmd(tmp_path, demos, None, "x", anchor_training=1.0)
 
 
+def test_a_retrieval_off_network_can_be_anchored_to_a_memory(world, tmp_path) -> None:
+    root, enc, demos, bank, _ = world
+    # k 0: the network retrieves nothing; --bank and --anchor give it a memory for the anchoring alone
+    cmd = train_cmd(tmp_path, demos, bank, "bc-anchor", k=0, anchor=1e-6, retrieval_scope="task", steps=2)
+    run_training(cmd, encoder=enc)
+    run = json.loads((cmd.out / "config.json").read_text())
+    assert run["generator"]["k"] == 0 and run["retrieval"] is False
+    assert run["bank_path"] == str(bank.resolve()) and run["bank_identity"]["root"] == str(bank.resolve())
+    policy = RAEAPolicy.from_pretrained(cmd.out, encoder=enc)
+    ep = make_episode("hammer-v3", 9)
+    obs = {"images": {c: ep.images[c][3] for c in CAMS}, "proprio": ep.proprio[3], "task": "hammer-v3"}
+    chunk = policy.predict_chunk(obs, "do hammer-v3", first_frame=False)
+    assert policy.last_retrieved is not None and policy.retrieved_tasks == ["hammer-v3"]  # task scope, k 1
+    nearest = MemoryBank.open(bank).payload(policy.last_retrieved[:1])
+    # lambda ~ 0: the output is the nearest fragment's actions
+    np.testing.assert_allclose(chunk, nearest["actions"][0, : len(chunk), :4], rtol=1e-4, atol=1e-4)
+    plain = RAEAPolicy(policy.generator, policy.normalizer, policy.embodiment, list(CAMS), enc)  # no memory
+    assert not np.allclose(plain.predict_chunk(obs, "do hammer-v3", False), chunk, atol=1e-3)
+    assert plain.last_retrieved is None
+    with pytest.raises(UserError, match="it needs --bank"):
+        train_cmd(tmp_path, demos, None, "x", k=0, anchor=1.0)
+    with pytest.raises(UserError, match="no retriever"):
+        RAEAPolicy(policy.generator, policy.normalizer, policy.embodiment, list(CAMS), enc, anchor=1.0)
+
+
 def test_instruction_scope_infers_the_task_from_language(world) -> None:
     _, enc, _, bank, _ = world
     mb = MemoryBank.open(bank)

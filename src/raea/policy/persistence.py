@@ -70,22 +70,34 @@ def bank_identity(bank: Any) -> dict:
     }
 
 
+def reads_memory(run: RunConfig) -> bool:
+    """Whether the run's policy reads a memory bank: its generator retrieves (``k >= 1``), or its output is
+    anchored at inference (``anchor``), which needs the nearest fragment even when the generator
+    retrieves nothing (a retrieval-off network anchored to a memory)."""
+    return int(run.require("generator")["k"]) > 0 or run.get("anchor") is not None
+
+
 def open_retriever(run: RunConfig, bank: Any, encoder: Any) -> Any:
+    """The run's retriever, over ``bank`` (path or bank) or else its ``bank_path``; with the generator's
+    ``k`` (1 for an anchored retrieval-off network, which reads only the nearest fragment's actions, so
+    any fragment length serves it)."""
     from raea.bank import MemoryBank, Retriever, RetrieverConfig
 
     generator = run.require("generator")
+    k = int(generator["k"])
     if bank is None:
         bank = run.bank_path
         if bank is None:
-            raise RunError(f"{run.path}: the policy retrieves (k={generator['k']}) but has no bank_path")
+            what = f"retrieves (k={k})" if k else f"is anchored to a memory (anchor={run.get('anchor')})"
+            raise RunError(f"{run.path}: the policy {what} but has no bank_path")
     if isinstance(bank, str | Path):
         if not Path(bank).exists():
             raise RunError(f"{run.path}: memory bank {str(bank)!r} does not exist; pass bank=...")
         bank = MemoryBank.open(bank)
-    if bank.fragment_length != generator["fragment_length"]:
+    if k and bank.fragment_length != generator["fragment_length"]:
         raise RunError(
             f"{run.path}: bank fragment_length {bank.fragment_length} != the generator's {generator['fragment_length']}"
         )
     rcfg = dict(run.get("retriever") or {})
-    rcfg["k"] = int(generator["k"])
+    rcfg["k"] = max(k, 1)
     return Retriever(bank, encoder, RetrieverConfig(**rcfg))

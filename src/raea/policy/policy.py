@@ -40,7 +40,13 @@ from raea.policy.batch import (
 from raea.policy.configuration_raea import RAEAConfig
 from raea.policy.modeling_raea import RAEAGenerator
 from raea.policy.normalize import Normalizer
-from raea.policy.persistence import bank_identity, load_generator, open_retriever, save_generator
+from raea.policy.persistence import (
+    bank_identity,
+    load_generator,
+    open_retriever,
+    reads_memory,
+    save_generator,
+)
 from raea.policy.scope import TaskScope, anchor_chunk, anchor_weight, check_anchor, distance_scale
 from raea.run import RunConfig, RunError, read_run_config
 from raea.schema import EmbodimentSpec
@@ -55,7 +61,8 @@ class RAEAPolicy:
         embodiment: the robot this policy drives.
         cameras: camera names, in the order the generator was trained on.
         encoder: a ``MultiModalEncoder`` holding ``"text"`` and ``"image"`` encoders.
-        retriever: a ``raea.bank.Retriever`` (``None`` iff ``generator.config.k == 0``).
+        retriever: a ``raea.bank.Retriever``: required when the generator retrieves (``k >= 1``) or the
+            output is anchored (``anchor``; a retrieval-off network may be anchored to a memory).
         run: the run's config (its ``query``, ``instruction`` and ``image_hw`` are read).
         n_action_steps: actions of each predicted chunk that are executed (default: the whole chunk).
         include, exclude: ``raea.bank.Filter`` restrictions on retrieval (e.g. the leakage guard).
@@ -115,6 +122,11 @@ class RAEAPolicy:
             raise UserError(
                 f"anchor={self.anchor}: this generator was trained with its output anchored (lambda "
                 f"{self.generator.config.anchor_lambda}), which it keeps at inference; do not anchor it again"
+            )
+        if self.anchor is not None and retriever is None:
+            raise UserError(
+                f"anchor={self.anchor} pulls the output toward the nearest fragment of a memory, but no "
+                "retriever (bank) was given"
             )
         self._anchor_scale: float | None = None
         self.pooled_tokens = self.run.get("tokens", "spatial") == "pooled"
@@ -224,14 +236,19 @@ class RAEAPolicy:
             query_obs=pooled.mean(axis=0),
         )
         retrieved = None
-        if c.retrieval:
+        if self.retriever is not None and (c.retrieval or self.anchor is not None):
             include = self.scope.include(observation, instruction) if self.scope is not None else self.include
-            retrieved = self._retrieve(instr, pooled.mean(axis=0), first_frame, include)
+            ids = self._search(instr, pooled.mean(axis=0), first_frame, include)
+            if c.retrieval:
+                anchor = self.normalizer if c.anchored else None
+                retrieved = gather_retrieved(
+                    self.retriever.bank, ids, self.normalizer.retrieved(), self.embodiment.name, anchor
+                )
         batch = {k: v.to(self.device) for k, v in collate([sample], c, self.normalizer, retrieved).items()}
         pred = self.generator.predict(batch)[0].cpu().numpy()  # (H, 9) normalised
         _, amask = self.embodiment.pad_action(np.zeros(self.embodiment.action_dim, np.float32))
         raw = self.normalizer.denormalize("action", np.where(amask, pred, 0.0), emb)
-        if self.anchor is not None and c.retrieval:
+        if self.anchor is not None:
             raw = self._anchored(raw, pooled.mean(axis=0))
         return self.embodiment.unpad_action(raw).astype(np.float32)
 
@@ -294,10 +311,11 @@ class RAEAPolicy:
         ]
         return np.stack([self._pooled[int(i)] for i in past])
 
-    def _retrieve(
+    def _search(
         self, instr: np.ndarray, obs: np.ndarray, first_frame: bool, include: Any | None
-    ) -> dict[str, np.ndarray]:
-        """The retrieved fragments' batch arrays (``include``: the retrieval filter of this step)."""
+    ) -> np.ndarray:
+        """The ids ``(1, k)`` of this step's retrieved fragments (``include``: its retrieval filter; -1 pads),
+        kept as :attr:`last_retrieved` with their tasks and robots."""
         assert self.retriever is not None
         inputs = query_inputs(self.query_mode, instr[None], obs[None], np.asarray([first_frame]))
         query = self.retriever.query_vectors(**inputs)
@@ -306,10 +324,7 @@ class RAEAPolicy:
         pay = self.retriever.bank.payload(ids[0][ids[0] >= 0])
         self.retrieved_tasks += [str(t) for t in pay["task"]]
         self.retrieved_robots += [str(e) for e in pay["embodiment"]]
-        anchor = self.normalizer if self.config.anchored else None
-        return gather_retrieved(
-            self.retriever.bank, ids, self.normalizer.retrieved(), self.embodiment.name, anchor
-        )
+        return ids
 
     # ------------------------------------------------------------------------------------------------
     # persistence
@@ -366,7 +381,7 @@ class RAEAPolicy:
         mine = json.loads(json.dumps(encoder.identity()))
         if saved and mine != saved:
             raise RunError(f"{run.path}: the policy was trained with encoders {saved}, but got {mine}")
-        retriever = open_retriever(run, bank, encoder) if generator.config.retrieval else None
+        retriever = open_retriever(run, bank, encoder) if reads_memory(run) else None
         embodiment = run.embodiment
         if embodiment is None:
             raise RunError(f"{run.path}: lacks the field 'embodiment' that a 'raea' run needs")

@@ -100,7 +100,8 @@ class TrainCmd:
             cameras come from RUN, and the options that set them here are ignored.
         anchor: REGENT's output anchoring at inference, its lambda: the predicted actions are pulled
             toward the nearest retrieved fragment's, by exp(-lambda * d) for its distance d in units of
-            the bank's distance scale (omit: off). Training is unchanged.
+            the bank's distance scale (omit: off). Training is unchanged. With --k 0 the retrieval-off
+            network is anchored to --bank: it reads the bank's nearest fragment only for the anchoring.
         anchor_training: REGENT's interpolation trained in, its lambda: the generator's output is
             ``w * a_NN + (1 - w) * a_pred`` for the nearest retrieved fragment (``w = exp(-lambda * d)``, d in
             units of the bank's distance scale), the loss is on that mix, and the network keeps the rule at
@@ -214,6 +215,10 @@ class TrainCmd:
             check_memory_demos((1, 1), "all" if scope == "all" else "task")
         check_choice("--tokens", self.tokens, TOKEN_MODES)
         check_anchor(self.anchor)
+        if self.anchor is not None and self.bank is None:
+            raise UserError(
+                f"--anchor {self.anchor} pulls the output toward the nearest fragment of a memory: it needs --bank"
+            )
         if self.anchor_training is not None and not 0.0 < self.anchor_training <= MAX_ANCHOR:
             raise UserError(f"--anchor-training must be in (0, {MAX_ANCHOR:g}], got {self.anchor_training}")
         if self.anchor is not None and self.anchor_training is not None:
@@ -246,6 +251,11 @@ class TrainCmd:
     @property
     def retrieval(self) -> bool:
         return self.bank is not None and self.k > 0
+
+    @property
+    def reads_memory(self) -> bool:
+        """Whether the policy reads ``--bank``: it retrieves, or its output is anchored to it (``--anchor``)."""
+        return self.bank is not None and (self.k > 0 or self.anchor is not None)
 
     @property
     def scope(self) -> str:
@@ -396,19 +406,20 @@ def _run_config(
     dataset: EpisodeSource,
     cameras: list[str],
     features: list,
-    bank: Any | None,
+    memory: Any | None,
     encoder: Any,
     rcfg: Any,
 ) -> RunConfig:
-    """config.json of the run, besides the generator config (read by RAEAPolicy and the eval harness)."""
+    """config.json of the run, besides the generator config (read by RAEAPolicy and the eval harness);
+    ``memory``: the bank the policy reads (retrieves from, or is anchored to), or ``None``."""
     hw = _image_hw(dataset, cameras[0])
     tasks = sorted({f.task for f in features})
     observation = parse_observation(cmd.observation)
     extra: dict[str, Any] = {
-        "retrieval": bank is not None,
+        "retrieval": cmd.retrieval,
         "image_hw": hw,
         "dataset_fingerprint": dataset_fingerprint(dataset),
-        "bank_identity": bank_identity(bank) if bank is not None else None,
+        "bank_identity": bank_identity(memory) if memory is not None else None,
         "encoder_identity": json.loads(json.dumps(encoder.identity())),
         "embodiment": dataset.embodiment.to_dict(),
         "retriever": {k: v for k, v in asdict(rcfg).items() if k != "k"},
@@ -427,7 +438,7 @@ def _run_config(
 
         points = int(dataset.features[POINTCLOUD]["shape"][0])
         extra["pointcloud_bounds"] = [list(b) for b in _pointcloud_bounds(cmd, dataset)]
-    memory = sorted(set(tasks) & {str(t) for t in bank.tasks()}) if bank is not None else []
+    memory = sorted(set(tasks) & {str(t) for t in memory.tasks()}) if memory is not None else []
     if memory:  # the bank holds the run's own tasks: a memory of their target demonstrations
         extra["memory_tasks"] = memory
     if cmd.init is not None:
@@ -436,7 +447,7 @@ def _run_config(
         extra["init"] = {"path": str(cmd.init.resolve()), "policy_checksum": policy_checksum(cmd.init)}
     return RunConfig(
         "raea",
-        method=cmd.method or ("raea" if bank is not None else "raea-noretrieval"),
+        method=cmd.method or ("raea" if cmd.retrieval else "raea-noretrieval"),
         suite=_suite_of(dataset),
         cameras=tuple(cameras),
         image_size=hw[0] if hw is not None else RunConfig.image_size,
@@ -445,7 +456,7 @@ def _run_config(
         num_demos=len(features) // max(1, len(tasks)),
         seed=cmd.seed,
         demos_path=cmd.demos.resolve(),
-        bank_path=cmd.bank.resolve() if bank is not None and cmd.bank is not None else None,
+        bank_path=cmd.bank.resolve() if memory is not None and cmd.bank is not None else None,
         extra=extra,
     )
 
@@ -531,16 +542,18 @@ def _prepare(cmd: TrainCmd, encoder: Any | None, init: _Init | None = None) -> _
         raise UserError(f"--cameras {unknown} are not in the demos {str(cmd.demos)!r}; it has {views}")
     check_views(cameras)
     keep = _select_tasks(cmd, dataset)
-    bank = MemoryBank.open(cmd.bank) if cmd.retrieval and cmd.bank is not None else None
+    # the bank the policy reads: to retrieve from, or (a retrieval-off network with --anchor) to anchor to
+    memory = MemoryBank.open(cmd.bank) if cmd.bank is not None and cmd.reads_memory else None
+    bank = memory if cmd.retrieval else None
     state = cameras == [STATE_VIEW]
-    if bank is not None and (list(bank.manifest["cameras"]) == [STATE_VIEW]) != state:
+    if memory is not None and (list(memory.manifest["cameras"]) == [STATE_VIEW]) != state:
         raise UserError(
-            f"--cameras {','.join(cameras)} but the bank {str(cmd.bank)!r} encodes {','.join(bank.manifest['cameras'])}: "
+            f"--cameras {','.join(cameras)} but the bank {str(cmd.bank)!r} encodes {','.join(memory.manifest['cameras'])}: "
             f"a policy of the {STATE_VIEW!r} view needs a bank of it, and a policy of cameras a bank of cameras"
         )
     if encoder is None:
         encoder = encoders_for(
-            bank.manifest["encoder"] if bank is not None else None,
+            memory.manifest["encoder"] if memory is not None else None,
             state_dim=environment_state_dim(dataset) if state else None,
         )
     cache = Path(cmd.cache_dir or default_cache_dir() / "features")
@@ -589,7 +602,7 @@ def _prepare(cmd: TrainCmd, encoder: Any | None, init: _Init | None = None) -> _
         instruction_dropout=cmd.instruction_dropout,
         memory_demos=parse_memory_demos(cmd.memory_demos),
     )
-    run = _run_config(cmd, dataset, cameras, features, bank, encoder, rcfg).with_updates(
+    run = _run_config(cmd, dataset, cameras, features, memory, encoder, rcfg).with_updates(
         generator=config.to_dict()
     )
     return _Prepared(

@@ -18,14 +18,16 @@ then every method rolls out from the same starts:
 - ``gen-ft``: the generalist briefly fine-tuned on the N demos; ``gen-ft-anchor``: that run (its weights
   copied) anchored at inference;
 - ``mtbc``: multi-task BC, zero-shot (it never saw the demos; evaluated once, N = 0); ``mtbc-ft``:
-  fine-tuned on the N demos;
+  fine-tuned on the N demos (``mtbc-state``, ``mtbc-state-ft``: the same on the state view);
 - ``bc``: per-task BC on the N demos (the retrieval-off network of ``raea reproduce``); ``raea``:
   per-task RAEA retrieving from the training tasks' bank (the paper's rule);
 - ``play``: retrieve-and-play, the nearest fragment of the task's memory played (deterministic: one seed);
 - the ``-state`` methods: the same on the simulator state in place of the cameras (REGENT's input), with
   a bank of the state view; ``gen-state`` sees REGENT's inputs, ``gen-state-ft`` is it fine-tuned,
   ``gen-state-ft-long`` the same for as many steps as per-task BC trains, and the ``-anchor`` methods are
-  those fine-tuned runs (their weights copied) anchored at inference.
+  those runs (their weights copied) anchored at inference; ``bc-state-anchor`` and
+  ``mtbc-state-ft-anchor`` anchor retrieval-off networks to the task's memory (the control: anchoring
+  without a network that reads the memory).
 
 Settings are chosen on training-task validation (``--val-demos`` of the generalist, and tasks left out of
 it), never on the evaluation starts. Every stage resumes and skips finished work; runs go seed-major
@@ -52,6 +54,7 @@ from raea.eval.reproduce.generalist_presets import (
     KIND,
     LONG_FINE_TUNE,
     METHODS,
+    MULTITASK_BC,
     RELATIVE,
     SEES_STATE,
     STATE,
@@ -61,9 +64,9 @@ from raea.eval.reproduce.generalist_presets import (
 from raea.sim.base import SuiteSpec, get_suite
 
 DONE = ".done"
-FINE_TUNED = ("gen-ft", "gen-state-ft", "gen-state-ft-long", "mtbc-ft", "mtbc")
-"""The methods that start from a generalist network and train it on the N demos (``mtbc``: zero steps,
-no memory)."""
+FINE_TUNED = ("gen-ft", "gen-state-ft", "gen-state-ft-long", "mtbc-ft", "mtbc-state-ft", *MULTITASK_BC)
+"""The methods that start from a generalist network and train it on the N demos (the zero-shot
+:data:`MULTITASK_BC` methods: zero steps, no memory)."""
 
 
 @dataclass(frozen=True)
@@ -123,11 +126,11 @@ class Generalist:
         out = []
         for n in self.preset.demos:
             for m in self.preset.methods:
-                if m == "mtbc" or (m.startswith("play") and seed != self.preset.train_seeds[0]):
+                if m in MULTITASK_BC or (m.startswith("play") and seed != self.preset.train_seeds[0]):
                     continue
                 out += [self.job(m, t, n, seed) for t in self.heldout]
-        if "mtbc" in self.preset.methods:
-            out += [self.job("mtbc", t, 0, seed) for t in self.heldout]
+        for m in (m for m in MULTITASK_BC if m in self.preset.methods):
+            out += [self.job(m, t, 0, seed) for t in self.heldout]
         return out
 
 
@@ -214,6 +217,7 @@ def train_generalists(g: Generalist, seed: int, report: Path, threads: int | Non
         ("gen-few", "the same, trained with a memory of 1-5 demos", FEW),
         ("gen-few-interp", "the same with REGENT's interpolation", {**FEW, "anchor_training": p.interp}),
         ("mtbc", "multi-task BC", {"k": 0}),
+        ("mtbc-state", "multi-task BC on the simulator state", {**STATE, "k": 0}),
         ("gen-rel-state", "gen-rel on the simulator state", {**RELATIVE, **STATE}),
         ("gen-state", "the generalist on REGENT's inputs (its state, no instruction)", SEES_STATE),
         (
@@ -247,7 +251,7 @@ def _train_network(g: Generalist, kind: str, seed: int, extra: dict[str, Any], t
     cmd = TrainCmd(
         demos=g.work / "demos" / "train",
         out=out,
-        bank=g.bank(state=on_state(kind)) if kind != "mtbc" else None,
+        bank=None if kind in MULTITASK_BC else g.bank(state=on_state(kind)),
         seed=seed,
         steps=p.gen_steps,
         val_demos=g.work / "demos" / "val",
@@ -298,18 +302,19 @@ def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
         run_training(cmd)
     elif m in FINE_TUNED:
         kind = KIND[m]
-        steps = 0 if m == "mtbc" else p.task_steps if m in LONG_FINE_TUNE else p.ft_steps
+        steps = 0 if m in MULTITASK_BC else p.task_steps if m in LONG_FINE_TUNE else p.ft_steps
         # the instruction is dropped as often as in the network's own training (gen-state: always)
         dropout = SEES_STATE["instruction_dropout"] if state else p.gen.get("instruction_dropout", 0.0)
-        options = {} if kind == "mtbc" else {"instruction_dropout": dropout}
+        retrieves = kind not in MULTITASK_BC
+        options = {"instruction_dropout": dropout} if retrieves else {}
         cmd = TrainCmd(
             demos=demos,
             out=job.run,
-            bank=None if kind == "mtbc" else g.bank(job.demos, state),
+            bank=g.bank(job.demos, state) if retrieves else None,
             init=g.generalist(kind, job.seed),
             steps=steps,
             lr=p.ft_lr,
-            retrieval_scope="all" if kind == "mtbc" else "task",
+            retrieval_scope="task" if retrieves else "all",
             batch_size=int(p.gen.get("batch_size", 32)),
             checkpoint_every=max(steps, 1),
             **options,
@@ -344,8 +349,21 @@ def _anchored_copy(g: Generalist, job: Job, threads: int | None) -> None:
         p.name for p in base.run.iterdir() if p.is_file() and p.name.endswith((".safetensors", ".json"))
     ):
         shutil.copy2(base.run / name, job.run / name)
-    anchor = g.preset.state_interp if on_state(job.method) else g.preset.interp
-    write_run_config(job.run, read_run_config(base.run).with_updates(anchor=anchor))
+    state = on_state(job.method)
+    cfg = read_run_config(base.run)
+    updates: dict[str, Any] = {"anchor": g.preset.state_interp if state else g.preset.interp}
+    if not cfg.get("retrieval"):  # a retrieval-off network: the task's memory, for the anchoring alone
+        from raea.bank import MemoryBank
+        from raea.policy.persistence import bank_identity
+
+        bank = g.bank(job.demos, state)
+        updates |= {
+            "bank_path": bank.resolve(),
+            "bank_identity": bank_identity(MemoryBank.open(bank)),
+            "memory_tasks": [job.task],
+            "retrieval_scope": "task",
+        }
+    write_run_config(job.run, cfg.with_updates(**updates))
 
 
 def make_runs(g: Generalist, jobs: Sequence[Job], threads: int | None = None) -> None:

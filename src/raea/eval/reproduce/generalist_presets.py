@@ -45,7 +45,14 @@ METHODS: dict[str, str] = {
     "gen-state-ft-anchor": "gen-state-ft with REGENT's output anchoring at inference (the same weights)",
     "gen-state-ft-long": "gen-state fine-tuned on the N demos for as many steps as per-task BC trains",
     "gen-state-ft-long-anchor": "gen-state-ft-long anchored at inference (as gen-state-ft-anchor)",
+    "mtbc-state": "multi-task BC on the simulator state (mtbc's network, the state view), zero-shot",
+    "mtbc-state-ft": "mtbc-state fine-tuned on the N demos (as mtbc-ft)",
+    "mtbc-state-ft-anchor": (
+        "mtbc-state-ft anchored at inference to the task's memory (the same weights; its network retrieves "
+        "nothing, the memory serves the anchoring alone)"
+    ),
     "bc-state": "per-task BC on the N demos' states",
+    "bc-state-anchor": "bc-state anchored at inference to the task's memory of the N demos (the same weights)",
     "play-state": "retrieve-and-play by the state's distance (REGENT's 1-nearest-neighbour baseline)",
 }
 """Method label -> what it is (the report's legend)."""
@@ -72,6 +79,8 @@ KIND: dict[str, str] = {
     "gen-state-ft-anchor": "gen-state",
     "gen-state-ft-long": "gen-state",
     "gen-state-ft-long-anchor": "gen-state",
+    "mtbc-state": "mtbc-state",
+    "mtbc-state-ft": "mtbc-state",
 }
 """Method -> the generalist network it runs (trained once per seed under ``WORK/KIND/seedS``)."""
 
@@ -79,10 +88,18 @@ ANCHORED: dict[str, str] = {
     "gen-ft-anchor": "gen-ft",
     "gen-state-ft-anchor": "gen-state-ft",
     "gen-state-ft-long-anchor": "gen-state-ft-long",
+    "mtbc-state-ft-anchor": "mtbc-state-ft",
+    "bc-state-anchor": "bc-state",
 }
 """Method -> the method whose run it is, anchored at inference (lambda: its view's interpolation lambda,
 ``state_interp`` or ``interp``): it copies that run's weights rather than training them again, so the two
-differ by the anchoring alone."""
+differ by the anchoring alone. A retrieval-off run (``bc-state``, ``mtbc-state-ft``) is given the bank of
+the task's N demos to anchor to: its network still retrieves nothing, which separates what anchoring to
+the memory gives from what a network that reads the memory gives."""
+
+MULTITASK_BC = ("mtbc", "mtbc-state")
+"""The retrieval-off networks (multi-task BC), and their zero-shot methods: they never see the N demos, so
+each is evaluated once per seed (N = 0)."""
 
 LONG_FINE_TUNE = ("gen-state-ft-long",)
 """The fine-tuned methods that train ``task_steps`` steps (per-task BC's budget) rather than ``ft_steps``."""

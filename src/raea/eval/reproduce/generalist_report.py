@@ -14,10 +14,9 @@ from pathlib import Path
 from typing import Any
 
 from raea.device import describe_machine
+from raea.eval.reproduce.generalist_presets import MULTITASK_BC
 from raea.eval.stats import compare, format_comparison, wilson_interval
 
-N_FREE = ("mtbc",)
-"""Methods evaluated once, at N = 0 (they never see the held-out demos): compared at every N."""
 ONE_SEED = ("play", "play-state")
 """Deterministic methods evaluated at the first training seed only: paired with every seed's cells."""
 
@@ -28,7 +27,7 @@ def _by_start(cells: Sequence[Any], demos: Sequence[int], seeds: Sequence[int]) 
     out: dict = {}
     for c in cells:
         k = c.key
-        ns = demos if k.method in N_FREE else [k.demos]
+        ns = demos if k.method in MULTITASK_BC else [k.demos]
         ss = seeds if k.method in ONE_SEED else [k.train_seed]
         for n in ns:
             for s in ss:
@@ -54,7 +53,7 @@ def _rate(cells: Sequence[Any]) -> str:
 
 
 def _cells_at(cells: Sequence[Any], method: str, n: int, task: str | None = None) -> list:
-    want = 0 if method in N_FREE else n
+    want = 0 if method in MULTITASK_BC else n
     return [c for c in cells if c.key.method == method and c.key.demos == want and task in (None, c.key.task)]
 
 
@@ -109,7 +108,7 @@ def _plot(g: Any, cells: Sequence[Any], refs: Sequence[Any], path: Path) -> bool
             lo.append(100 * (k / total - low))
             hi.append(100 * (high - k / total))
             rs.append(normalised_return(at, refs))
-        style = "--" if m in N_FREE or m in ONE_SEED else "-"
+        style = "--" if m in MULTITASK_BC or m in ONE_SEED else "-"
         ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, linestyle=style, label=m)
         bx.plot(
             [x for x, r in zip(xs, rs, strict=True) if r is not None],
