@@ -336,34 +336,44 @@ def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
 
 def _anchored_copy(g: Generalist, job: Job, threads: int | None) -> None:
     """An :data:`ANCHORED` method's run: its base method's run of the same job (made first if it is not
-    done), the weights copied and the output anchored at inference with its view's interpolation
-    lambda (the rule that chose it is the same for images and states)."""
-    from raea.run import read_run_config, write_run_config
-
+    done), anchored at inference with its view's interpolation lambda (the rule that chose it is the
+    same for images and states) by :func:`anchored_run`; a retrieval-off base gets the task's memory."""
     base = g.job(ANCHORED[job.method], job.task, job.demos, job.seed)
     make_run(g, base, threads)
-    if job.run.exists():  # a copy cut off before its marker
-        shutil.rmtree(job.run)
-    job.run.mkdir(parents=True)
-    for name in (
-        p.name for p in base.run.iterdir() if p.is_file() and p.name.endswith((".safetensors", ".json"))
-    ):
-        shutil.copy2(base.run / name, job.run / name)
     state = on_state(job.method)
-    cfg = read_run_config(base.run)
-    updates: dict[str, Any] = {"anchor": g.preset.state_interp if state else g.preset.interp}
-    if not cfg.get("retrieval"):  # a retrieval-off network: the task's memory, for the anchoring alone
+    lam = g.preset.state_interp if state else g.preset.interp
+    anchored_run(base.run, job.run, lam, g.bank(job.demos, state), job.task)
+
+
+def anchored_run(base: Path, out: Path, anchor: float, memory: Path, task: str) -> None:
+    """``out``: the run ``base`` with its weights copied (not trained again) and REGENT's output anchoring
+    at inference, lambda ``anchor``; so the two differ by the anchoring alone. A retrieval-off ``base``
+    (``k = 0``) is anchored to the bank ``memory``, restricted to ``task`` (its network still retrieves
+    nothing; a retrieving one keeps its own bank). ``out`` is replaced; its ``config.json``, written last,
+    is its commit point."""
+    from raea.run import read_run_config, write_run_config
+
+    if out.exists():  # a copy cut off before its marker
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    for name in (
+        p.name for p in base.iterdir() if p.is_file() and p.name.endswith((".safetensors", ".json"))
+    ):
+        if name != "config.json":
+            shutil.copy2(base / name, out / name)
+    cfg = read_run_config(base)
+    updates: dict[str, Any] = {"anchor": anchor}
+    if not cfg.get("retrieval"):
         from raea.bank import MemoryBank
         from raea.policy.persistence import bank_identity
 
-        bank = g.bank(job.demos, state)
         updates |= {
-            "bank_path": bank.resolve(),
-            "bank_identity": bank_identity(MemoryBank.open(bank)),
-            "memory_tasks": [job.task],
+            "bank_path": memory.resolve(),
+            "bank_identity": bank_identity(MemoryBank.open(memory)),
+            "memory_tasks": [task],
             "retrieval_scope": "task",
         }
-    write_run_config(job.run, cfg.with_updates(**updates))
+    write_run_config(out, cfg.with_updates(**updates))
 
 
 def make_runs(g: Generalist, jobs: Sequence[Job], threads: int | None = None) -> None:
