@@ -119,6 +119,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         assert anchored["anchor"] == 3.4 and anchored["retrieval_scope"] == "task"
         assert anchored["memory_tasks"] == ["reach-left"] and plain.get("anchor") is None
         assert f"{base}-anchor vs {base}" in text.replace("`", "")
+    assert text.replace("`", "").count("N = 2: bc-state-anchor vs bc-state ") == 1  # BC is its own base
     mtbc_ft = json.loads((work / "runs" / "mtbc-state-ft" / "reach-left-2-seed0" / "config.json").read_text())
     assert mtbc_ft["init"]["path"].endswith("mtbc-state/seed0") and mtbc_ft["generator"]["use_instruction"]
     sees = json.loads((work / "runs" / "gen-state" / "reach-left-2-seed0" / "config.json").read_text())[

@@ -232,7 +232,8 @@ def write_report(
         for m in methods:
             # every method against BC on images; a method of the state view against BC on states too
             bases = ("bc", "bc-state") if on_state(m) else ("bc",)
-            for base in (*bases, VARIANT_OF[m]) if m in VARIANT_OF else bases:
+            variant = (VARIANT_OF[m],) if VARIANT_OF.get(m) not in (None, *bases) else ()
+            for base in (*bases, *variant):
                 c = compare(by_start, m, base, n) if m != base else None
                 if c is not None:
                     lines.append(f"- N = {n}: {format_comparison(c)}")
