@@ -51,6 +51,9 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         "mtbc-state",
         "mtbc-state-ft",
         "mtbc-state-ft-anchor",
+        "mtbc-state-long",
+        "mtbc-state-long-ft",
+        "mtbc-state-long-ft-anchor",
         "bc-state",
         "bc-state-anchor",
         "play-state",
@@ -66,7 +69,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         gen["num_demos"] == 2 and gen["memory_tasks"] == ["reach-left"] and gen["retrieval_scope"] == "task"
     )
     cells = list((report / "cells").rglob("*.json"))
-    assert len(cells) == 2 * 27 + 2 + 2  # 27 methods at each N, zero-shot MT-BC (two views) once, references
+    assert len(cells) == 2 * 29 + 3 + 2  # 29 methods at each N, zero-shot MT-BC (3 networks) once, references
     interp = json.loads((work / "runs" / "gen-interp" / "reach-left-2-seed0" / "config.json").read_text())
     assert interp["generator"]["anchor_lambda"] > 0 and interp["init"]["path"].endswith("gen-interp/seed0")
     blind_kinds = (
@@ -95,6 +98,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
             "gen-few-interp",
             "mtbc",
             "mtbc-state",
+            "mtbc-state-long",
             "gen-rel-state",
             "gen-state",
             "gen-state-interp",
@@ -104,13 +108,13 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     state_bank = json.loads((work / "banks" / "train-state+heldout-2" / "manifest.json").read_text())
     assert state_bank["cameras"] == ["state"] and "state" in state_bank["encoder"]["encoders"]
     for method in (m for m in methods if on_state(m)):
-        n = 0 if method == "mtbc-state" else 2  # zero-shot: never saw the demos
+        n = 0 if method in ("mtbc-state", "mtbc-state-long") else 2  # zero-shot: never saw the demos
         run = json.loads((work / "runs" / method / f"reach-left-{n}-seed0" / "config.json").read_text())
         assert run["cameras"] == ["state"], method
-        reads = method not in ("bc-state", "mtbc-state", "mtbc-state-ft")  # retrieves, or is anchored
+        reads = not method.startswith(("bc-state", "mtbc-state")) or method.endswith("anchor")
         assert (run.get("bank_path") or "").endswith("train-state+heldout-2") == reads, method
     # a retrieval-off network anchored to the task's memory: the same weights, the memory for the anchor
-    for base in ("bc-state", "mtbc-state-ft"):
+    for base in ("bc-state", "mtbc-state-ft", "mtbc-state-long-ft"):
         plain = json.loads((work / "runs" / base / "reach-left-2-seed0" / "config.json").read_text())
         anchored = json.loads(
             (work / "runs" / f"{base}-anchor" / "reach-left-2-seed0" / "config.json").read_text()
@@ -122,6 +126,13 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     assert text.replace("`", "").count("N = 2: bc-state-anchor vs bc-state ") == 1  # BC is its own base
     mtbc_ft = json.loads((work / "runs" / "mtbc-state-ft" / "reach-left-2-seed0" / "config.json").read_text())
     assert mtbc_ft["init"]["path"].endswith("mtbc-state/seed0") and mtbc_ft["generator"]["use_instruction"]
+    # mtbc-state-long: the same network trained the preset's long_steps, not gen_steps
+    steps = {
+        k: json.loads((work / k / "seed0" / "train_summary.json").read_text())["step"]
+        for k in ("mtbc-state", "mtbc-state-long")
+    }
+    assert steps == {"mtbc-state": 4, "mtbc-state-long": 6}
+    assert "mtbc-state-long-ft vs mtbc-state-ft" in text.replace("`", "")
     sees = json.loads((work / "runs" / "gen-state" / "reach-left-2-seed0" / "config.json").read_text())[
         "generator"
     ]

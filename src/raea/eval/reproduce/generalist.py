@@ -18,15 +18,16 @@ then every method rolls out from the same starts:
 - ``gen-ft``: the generalist briefly fine-tuned on the N demos; ``gen-ft-anchor``: that run (its weights
   copied) anchored at inference;
 - ``mtbc``: multi-task BC, zero-shot (it never saw the demos; evaluated once, N = 0); ``mtbc-ft``:
-  fine-tuned on the N demos (``mtbc-state``, ``mtbc-state-ft``: the same on the state view);
+  fine-tuned on the N demos (``mtbc-state``, ``mtbc-state-ft``: the same on the state view;
+  ``mtbc-state-long``, ``-long-ft``: trained the preset's ``long_steps`` whatever ``--gen-steps`` says);
 - ``bc``: per-task BC on the N demos (the retrieval-off network of ``raea reproduce``); ``raea``:
   per-task RAEA retrieving from the training tasks' bank (the paper's rule);
 - ``play``: retrieve-and-play, the nearest fragment of the task's memory played (deterministic: one seed);
 - the ``-state`` methods: the same on the simulator state in place of the cameras (REGENT's input), with
   a bank of the state view; ``gen-state`` sees REGENT's inputs, ``gen-state-ft`` is it fine-tuned,
   ``gen-state-ft-long`` the same for as many steps as per-task BC trains, and the ``-anchor`` methods are
-  those runs (their weights copied) anchored at inference; ``bc-state-anchor`` and
-  ``mtbc-state-ft-anchor`` anchor retrieval-off networks to the task's memory (the control: anchoring
+  those runs (their weights copied) anchored at inference; ``bc-state-anchor``, ``mtbc-state-ft-anchor``
+  and ``mtbc-state-long-ft-anchor`` anchor retrieval-off networks to the task's memory (the control: anchoring
   without a network that reads the memory).
 
 Settings are chosen on training-task validation (``--val-demos`` of the generalist, and tasks left out of
@@ -64,7 +65,15 @@ from raea.eval.reproduce.generalist_presets import (
 from raea.sim.base import SuiteSpec, get_suite
 
 DONE = ".done"
-FINE_TUNED = ("gen-ft", "gen-state-ft", "gen-state-ft-long", "mtbc-ft", "mtbc-state-ft", *MULTITASK_BC)
+FINE_TUNED = (
+    "gen-ft",
+    "gen-state-ft",
+    "gen-state-ft-long",
+    "mtbc-ft",
+    "mtbc-state-ft",
+    "mtbc-state-long-ft",
+    *MULTITASK_BC,
+)
 """The methods that start from a generalist network and train it on the N demos (the zero-shot
 :data:`MULTITASK_BC` methods: zero steps, no memory)."""
 
@@ -218,6 +227,11 @@ def train_generalists(g: Generalist, seed: int, report: Path, threads: int | Non
         ("gen-few-interp", "the same with REGENT's interpolation", {**FEW, "anchor_training": p.interp}),
         ("mtbc", "multi-task BC", {"k": 0}),
         ("mtbc-state", "multi-task BC on the simulator state", {**STATE, "k": 0}),
+        (
+            "mtbc-state-long",
+            f"the same, {p.long_steps} steps",
+            {**STATE, "k": 0, "steps": p.long_steps},
+        ),
         ("gen-rel-state", "gen-rel on the simulator state", {**RELATIVE, **STATE}),
         ("gen-state", "the generalist on REGENT's inputs (its state, no instruction)", SEES_STATE),
         (
@@ -248,16 +262,17 @@ def _train_network(g: Generalist, kind: str, seed: int, extra: dict[str, Any], t
     from raea.train.commands import TrainCmd, run_training
 
     p, out = g.preset, g.generalist(kind, seed)
+    options = {**p.gen, **extra, **({"threads": threads} if threads else {})}
     cmd = TrainCmd(
         demos=g.work / "demos" / "train",
         out=out,
         bank=None if kind in MULTITASK_BC else g.bank(state=on_state(kind)),
         seed=seed,
-        steps=p.gen_steps,
+        steps=options.pop("steps", p.gen_steps),
         val_demos=g.work / "demos" / "val",
         method=kind,
         progress=False,
-        **{**p.gen, **extra, **({"threads": threads} if threads else {})},
+        **options,
     )
     run_training(cmd)
     (out / DONE).write_text(_now())

@@ -51,6 +51,12 @@ METHODS: dict[str, str] = {
         "mtbc-state-ft anchored at inference to the task's memory (the same weights; its network retrieves "
         "nothing, the memory serves the anchoring alone)"
     ),
+    "mtbc-state-long": (
+        "mtbc-state trained the preset's long_steps (the paper budget, 20,000) even where --gen-steps "
+        "shortens the other networks, zero-shot"
+    ),
+    "mtbc-state-long-ft": "mtbc-state-long fine-tuned on the N demos (as mtbc-state-ft)",
+    "mtbc-state-long-ft-anchor": "mtbc-state-long-ft anchored at inference to the task's memory",
     "bc-state": "per-task BC on the N demos' states",
     "bc-state-anchor": "bc-state anchored at inference to the task's memory of the N demos (the same weights)",
     "play-state": "retrieve-and-play by the state's distance (REGENT's 1-nearest-neighbour baseline)",
@@ -81,6 +87,8 @@ KIND: dict[str, str] = {
     "gen-state-ft-long-anchor": "gen-state",
     "mtbc-state": "mtbc-state",
     "mtbc-state-ft": "mtbc-state",
+    "mtbc-state-long": "mtbc-state-long",
+    "mtbc-state-long-ft": "mtbc-state-long",
 }
 """Method -> the generalist network it runs (trained once per seed under ``WORK/KIND/seedS``)."""
 
@@ -89,6 +97,7 @@ ANCHORED: dict[str, str] = {
     "gen-state-ft-anchor": "gen-state-ft",
     "gen-state-ft-long-anchor": "gen-state-ft-long",
     "mtbc-state-ft-anchor": "mtbc-state-ft",
+    "mtbc-state-long-ft-anchor": "mtbc-state-long-ft",
     "bc-state-anchor": "bc-state",
 }
 """Method -> the method whose run it is, anchored at inference (lambda: its view's interpolation lambda,
@@ -97,14 +106,18 @@ differ by the anchoring alone. A retrieval-off run (``bc-state``, ``mtbc-state-f
 the task's N demos to anchor to: its network still retrieves nothing, which separates what anchoring to
 the memory gives from what a network that reads the memory gives."""
 
-MULTITASK_BC = ("mtbc", "mtbc-state")
+MULTITASK_BC = ("mtbc", "mtbc-state", "mtbc-state-long")
 """The retrieval-off networks (multi-task BC), and their zero-shot methods: they never see the N demos, so
 each is evaluated once per seed (N = 0)."""
 
 LONG_FINE_TUNE = ("gen-state-ft-long",)
 """The fine-tuned methods that train ``task_steps`` steps (per-task BC's budget) rather than ``ft_steps``."""
 
-VARIANT_OF: dict[str, str] = {**ANCHORED, "gen-state-ft-long": "gen-state-ft"}
+VARIANT_OF: dict[str, str] = {
+    **ANCHORED,
+    "gen-state-ft-long": "gen-state-ft",
+    "mtbc-state-long-ft": "mtbc-state-ft",
+}
 """Method -> the method it differs from by one change; the report pairs the two, from the same starts."""
 
 BLIND: dict[str, Any] = {"observation": "none", "instruction_dropout": 1.0, "fragment_tokens": "status"}
@@ -156,6 +169,8 @@ class GeneralistPreset:
         methods: the methods compared (keys of :data:`METHODS`).
         gen: ``raea train`` options of the generalist and of multi-task BC (which adds ``k=0``).
         gen_steps: the generalist's training steps; ft_steps, ft_lr: the brief fine-tune's.
+        long_steps: the ``-long`` networks' training steps (``mtbc-state-long``), which ``--gen-steps``
+            does not change: the CPU comparison shortens the others to 4,000.
         task_steps: per-task BC / RAEA training steps (and the :data:`LONG_FINE_TUNE` methods').
         fragment_length, stride: the bank's fragments (8 steps every 4: half the retrieved tokens of the
             default 16, which a many-task training run pays for at every step).
@@ -179,6 +194,7 @@ class GeneralistPreset:
     methods: tuple[str, ...]
     gen: Mapping[str, Any] = field(default_factory=dict)
     gen_steps: int = 20_000
+    long_steps: int = 20_000
     ft_steps: int = 300
     ft_lr: float = 3e-4
     task_steps: int = 1000
@@ -242,6 +258,7 @@ PRESETS: dict[str, GeneralistPreset] = {
         methods=tuple(METHODS),
         gen={**GENERALIST, "d_model": 32, "layers": 1, "batch_size": 8, "checkpoint_every": 10},
         gen_steps=4,
+        long_steps=6,
         ft_steps=2,
         task_steps=3,
         return_steps=5,
