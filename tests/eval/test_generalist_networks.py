@@ -41,3 +41,27 @@ def test_pending_networks_train_in_a_pool_and_finished_ones_are_kept(tmp_path, m
     g1 = replace(g, preset=replace(preset, methods=("gen-blind",)))
     G.train_generalists(g1, 0, tmp_path / "report", threads=2)
     assert json.loads((g.generalist("gen-blind", 0) / "train_summary.json").read_text())["threads"] == 2
+
+
+def test_the_long_network_keeps_its_steps_where_gen_steps_shortens_the_others(tmp_path, monkeypatch) -> None:
+    from raea.eval.reproduce.generalist_command import resolve
+    from raea.eval.reproduce.generalist_presets import METHODS, ON_REQUEST
+    from raea.train import commands
+
+    paper = PRESETS["paper"]
+    assert not set(ON_REQUEST) & set(paper.methods) and set(ON_REQUEST) <= set(METHODS)
+    g = resolve(
+        "metaworld", "paper", tmp_path / "work", 1, gen_steps=4000, methods=("mtbc-state-ft", *ON_REQUEST)
+    )
+    for name in ("train", "val"):
+        (g.work / "demos" / name).mkdir(parents=True)
+    trained: dict[str, int] = {}
+
+    def run_training(cmd) -> None:
+        trained[cmd.method] = cmd.steps
+        cmd.out.mkdir(parents=True)
+        (cmd.out / "train_summary.json").write_text("{}")
+
+    monkeypatch.setattr(commands, "run_training", run_training)
+    G.train_generalists(g, 0, tmp_path / "report")
+    assert trained == {"mtbc-state": 4000, "mtbc-state-long": paper.long_steps} and paper.long_steps == 20_000

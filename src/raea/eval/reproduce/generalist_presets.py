@@ -110,6 +110,10 @@ MULTITASK_BC = ("mtbc", "mtbc-state", "mtbc-state-long")
 """The retrieval-off networks (multi-task BC), and their zero-shot methods: they never see the N demos, so
 each is evaluated once per seed (N = 0)."""
 
+ON_REQUEST = ("mtbc-state-long", "mtbc-state-long-ft", "mtbc-state-long-ft-anchor")
+"""Methods left out of the paper preset's default set (run them with ``--methods``): at the preset's own
+``gen_steps`` (20,000) they repeat ``mtbc-state``; they differ only where ``--gen-steps`` shortens it."""
+
 LONG_FINE_TUNE = ("gen-state-ft-long",)
 """The fine-tuned methods that train ``task_steps`` steps (per-task BC's budget) rather than ``ft_steps``."""
 
@@ -243,7 +247,7 @@ PRESETS: dict[str, GeneralistPreset] = {
         demos=(1, 3, 5, 10),
         train_seeds=(0, 1, 2),
         rollouts=30,
-        methods=tuple(METHODS),
+        methods=tuple(m for m in METHODS if m not in ON_REQUEST),
         gen=GENERALIST,
     ),
     # the test suite's end-to-end run on the toy suite
