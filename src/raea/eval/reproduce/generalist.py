@@ -503,23 +503,78 @@ def run(g: Generalist, report: Path, threads: int | None = None) -> Path:
     return path
 
 
-def rewrite_report(g: Generalist, report: Path) -> Path:
+def _covered(g: Generalist, cell: Any) -> bool:
+    """Whether the preset's methods, held-out tasks, seeds and N cover ``cell`` (zero-shot cells at N = 0
+    included), or it is a reference (the expert's, the random policy's) of a held-out task."""
+    k, p = cell.key, g.preset
+    if k.task not in g.heldout:
+        return False
+    if k.method in ("expert", "random"):
+        return True
+    return k.method in p.methods and k.train_seed in p.train_seeds and (k.demos in p.demos or k.demos == 0)
+
+
+def gather_cells(g: Generalist, report: Path, sources: Sequence[Path]) -> int:
+    """Copies into the record of ``report`` the cells of other comparisons' records (``sources``, report
+    folders) that the preset covers, and their networks' training summaries; returns how many cells were
+    new. Nothing is written unless every cell,
+    recorded or gathered, was evaluated under one protocol (rollouts, evaluation seeds, step limit, return
+    steps), so that all of them come from the same starts, and no gathered cell contradicts a recorded
+    cell of its key (the same cell measured twice must have the same rollouts)."""
+    from raea.eval.cells import load_cells
+    from raea.eval.reproduce.record import record_cells
+
+    def protocol(c: Any) -> tuple:
+        return (c.params.rollouts, c.params.seeds, c.params.max_steps, c.params.return_steps)
+
+    have = {c.key: c for c in load_cells(report)}
+    new: dict = {}
+    for source in sources:
+        if not (source / "cells").is_dir():
+            raise UserError(f"--cells-from {str(source)!r}: no record of cells there (no cells/ folder)")
+        for c in (c for c in load_cells(source) if _covered(g, c)):
+            before = have.get(c.key) or new.get(c.key)
+            if before is not None and before.by_start() != c.by_start():
+                raise UserError(
+                    f"--cells-from {str(source)!r}: its cell {c.key} differs from the one already recorded "
+                    "(the same cell measured twice); remove one of them"
+                )
+            if before is None:
+                new[c.key] = c
+    seen: dict[tuple, Any] = {}
+    for c in [*have.values(), *new.values()]:
+        seen.setdefault(protocol(c), c)
+    if len(seen) > 1:
+        (a, ca), (b, cb) = list(seen.items())[:2]
+        raise UserError(
+            f"the cells were evaluated under different protocols (rollouts, seeds, step limit, return steps): "
+            f"{a} ({ca.key}) and {b} ({cb.key}); they do not share their starts"
+        )
+    record_cells(report, list(new.values()))
+    from raea.eval.reproduce.generalist_report import network_record
+
+    for kind in {KIND[m] for m in g.preset.methods if m in KIND}:  # the networks' training summaries
+        for seed, source in ((s, src) for s in g.preset.train_seeds for src in sources):
+            summary, mine = network_record(source, kind, seed), network_record(report, kind, seed)
+            if summary.is_file() and not mine.is_file():
+                mine.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(summary, mine)
+    return len(new)
+
+
+def rewrite_report(g: Generalist, report: Path, sources: Sequence[Path] = ()) -> Path:
     """The report written again from the cells recorded under ``report/cells`` that the preset's seeds,
-    N and methods cover (zero-shot cells at N = 0 included); nothing is run."""
+    N and methods cover (zero-shot cells at N = 0 included), after gathering those of ``sources`` into
+    that record (:func:`gather_cells`); nothing is run."""
     from raea.eval.cells import load_cells
     from raea.eval.reproduce.generalist_report import write_report
 
+    if sources:
+        _log(f"{gather_cells(g, report, sources)} cells gathered into {report / 'cells'}")
     recorded = load_cells(report)
     refs = [c for c in recorded if c.key.method in ("expert", "random") and c.key.task in g.heldout]
     p = g.preset
-    cells = [
-        c
-        for c in recorded
-        if c.key.method in p.methods
-        and c.key.task in g.heldout
-        and c.key.train_seed in p.train_seeds
-        and (c.key.demos in p.demos or c.key.demos == 0)
-    ]
+    cells = [c for c in recorded if c.key.method not in ("expert", "random") and _covered(g, c)]
     if not cells:
         raise UserError(
             f"{report}: no recorded cells of the methods {', '.join(p.methods)} at N in {list(p.demos)} "

@@ -52,6 +52,9 @@ class GeneralistCmd:
         report_only: rewrite the report from the cells recorded with it (``REPORT/cells``), for the
             seeds, N and methods asked, running nothing (e.g. after a run was cut off, or after
             methods were run by separate commands).
+        cells_from: with ``--report-only``, other comparisons' report folders (comma-separated) whose
+            recorded cells the preset covers are first copied into this report's record (refused if
+            they were evaluated under another protocol, or contradict a recorded cell).
     """
 
     suite: str = "metaworld"
@@ -67,6 +70,7 @@ class GeneralistCmd:
     workers: int = 2
     threads: int | None = None
     report_only: bool = False
+    cells_from: str | None = None
 
     def __post_init__(self) -> None:
         get_suite(self.suite)
@@ -87,6 +91,14 @@ class GeneralistCmd:
         for flag, path in (("--work", self.work), ("--report", self.report)):
             if path is not None and path.exists() and not path.is_dir():
                 raise UserError(f"{flag} {str(path)!r} exists and is not a folder")
+        sources = _split(self.cells_from)
+        if sources and not self.report_only:
+            raise UserError("--cells-from gathers recorded cells into a report: it needs --report-only")
+        if len(sources) > 64:
+            raise UserError(f"--cells-from takes at most 64 folders, got {len(sources)}")
+        for source in sources:
+            if not Path(source).is_dir():
+                raise UserError(f"--cells-from {source!r} is not a folder")
         self.resolved()
 
     def resolved(self) -> Generalist:
@@ -116,7 +128,8 @@ def reproduce_generalist(cmd: GeneralistCmd) -> int:
     """The ``raea reproduce SUITE-generalist`` stage: every stage, then the report's text."""
     t0 = time.time()
     if cmd.report_only:
-        path = rewrite_report(cmd.resolved(), cmd.report_dir)
+        sources = [Path(s) for s in _split(cmd.cells_from)]
+        path = rewrite_report(cmd.resolved(), cmd.report_dir, sources)
     else:
         path = run(cmd.resolved(), cmd.report_dir, cmd.threads)
     print(path.read_text())
