@@ -82,3 +82,13 @@ def test_cells_from_needs_report_only_and_folders(tmp_path, capsys) -> None:
     assert "is not a folder" in capsys.readouterr().err
     assert main([*base, "--report-only", "--cells-from", str(tmp_path)]) == 2
     assert "no cells/ folder" in capsys.readouterr().err
+
+
+def test_a_corrupt_training_summary_is_refused_before_any_cell_is_written(tmp_path, capsys) -> None:
+    other = _record(tmp_path / "other", _cell("mtbc-state-ft", "1110"))
+    (other / "networks").mkdir()
+    (other / "networks" / "mtbc-state__seed-0.json").write_text('{"step": 40')  # cut off
+    report = _record(tmp_path / "report", _cell("bc-state", "1000"))
+    assert _main(report, "--methods", "bc-state,mtbc-state-ft", "--cells-from", str(other)) == 2
+    assert "not a readable training summary" in capsys.readouterr().err
+    assert [c.key.method for c in load_cells(report)] == ["bc-state"] and not (report / "networks").exists()

@@ -517,17 +517,18 @@ def _covered(g: Generalist, cell: Any) -> bool:
 def gather_cells(g: Generalist, report: Path, sources: Sequence[Path]) -> int:
     """Copies into the record of ``report`` the cells of other comparisons' records (``sources``, report
     folders) that the preset covers, and their networks' training summaries; returns how many cells were
-    new. Nothing is written unless every cell,
-    recorded or gathered, was evaluated under one protocol (rollouts, evaluation seeds, step limit, return
-    steps), so that all of them come from the same starts, and no gathered cell contradicts a recorded
-    cell of its key (the same cell measured twice must have the same rollouts)."""
+    new. Nothing is written unless every covered cell, recorded or gathered, was evaluated under one
+    protocol (rollouts, evaluation seeds, step limit, return steps), so that all come from the same
+    starts, and no gathered cell contradicts the recorded cell of its key (start by start)."""
+    from raea.atomic import write_json_atomic
     from raea.eval.cells import load_cells
+    from raea.eval.reproduce.generalist_report import network_record
     from raea.eval.reproduce.record import record_cells
 
     def protocol(c: Any) -> tuple:
         return (c.params.rollouts, c.params.seeds, c.params.max_steps, c.params.return_steps)
 
-    have = {c.key: c for c in load_cells(report)}
+    have = {c.key: c for c in load_cells(report) if _covered(g, c)}
     new: dict = {}
     for source in sources:
         if not (source / "cells").is_dir():
@@ -550,15 +551,21 @@ def gather_cells(g: Generalist, report: Path, sources: Sequence[Path]) -> int:
             f"the cells were evaluated under different protocols (rollouts, seeds, step limit, return steps): "
             f"{a} ({ca.key}) and {b} ({cb.key}); they do not share their starts"
         )
-    record_cells(report, list(new.values()))
-    from raea.eval.reproduce.generalist_report import network_record
-
-    for kind in {KIND[m] for m in g.preset.methods if m in KIND}:  # the networks' training summaries
+    summaries: dict[Path, Any] = {}  # the networks' training summaries, read (and checked) before writing
+    for kind in {KIND[m] for m in g.preset.methods if m in KIND}:
         for seed, source in ((s, src) for s in g.preset.train_seeds for src in sources):
             summary, mine = network_record(source, kind, seed), network_record(report, kind, seed)
-            if summary.is_file() and not mine.is_file():
-                mine.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(summary, mine)
+            if summary.is_file() and not mine.is_file() and mine not in summaries:
+                try:
+                    summaries[mine] = json.loads(summary.read_text())
+                except (ValueError, UnicodeDecodeError) as e:
+                    raise UserError(
+                        f"--cells-from: {summary} is not a readable training summary ({e})"
+                    ) from e
+    record_cells(report, list(new.values()))
+    for mine, record in summaries.items():
+        mine.parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(mine, record)
     return len(new)
 
 
