@@ -53,15 +53,19 @@ def test_the_long_network_keeps_its_steps_where_gen_steps_shortens_the_others(tm
     g = resolve(
         "metaworld", "paper", tmp_path / "work", 1, gen_steps=4000, methods=("mtbc-state-ft", *ON_REQUEST)
     )
-    for name in ("train", "val"):
+    for name in ("train", "val", G.WIDE):
         (g.work / "demos" / name).mkdir(parents=True)
     trained: dict[str, int] = {}
+    demos: dict[str, str] = {}
 
     def run_training(cmd) -> None:
-        trained[cmd.method] = cmd.steps
+        trained[cmd.method], demos[cmd.method] = cmd.steps, cmd.demos.name
         cmd.out.mkdir(parents=True)
         (cmd.out / "train_summary.json").write_text("{}")
 
     monkeypatch.setattr(commands, "run_training", run_training)
     G.train_generalists(g, 0, tmp_path / "report")
-    assert trained == {"mtbc-state": 4000, "mtbc-state-long": paper.long_steps} and paper.long_steps == 20_000
+    assert trained == {"mtbc-state": 4000, "mtbc-state-long": paper.long_steps, "mtbc-state-wide": 4000}
+    assert paper.long_steps == 20_000
+    # the wide network alone trains on the wide training set, for the others' steps
+    assert demos == {"mtbc-state": "train", "mtbc-state-long": "train", "mtbc-state-wide": G.WIDE}

@@ -54,6 +54,9 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         "mtbc-state-long",
         "mtbc-state-long-ft",
         "mtbc-state-long-ft-anchor",
+        "mtbc-state-wide",
+        "mtbc-state-wide-ft",
+        "mtbc-state-wide-ft-anchor",
         "bc-state",
         "bc-state-anchor",
         "play-state",
@@ -69,7 +72,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         gen["num_demos"] == 2 and gen["memory_tasks"] == ["reach-left"] and gen["retrieval_scope"] == "task"
     )
     cells = list((report / "cells").rglob("*.json"))
-    assert len(cells) == 2 * 29 + 3 + 2  # 29 methods at each N, zero-shot MT-BC (3 networks) once, references
+    assert len(cells) == 2 * 31 + 4 + 2  # 31 methods at each N, zero-shot MT-BC (4 networks) once, references
     interp = json.loads((work / "runs" / "gen-interp" / "reach-left-2-seed0" / "config.json").read_text())
     assert interp["generator"]["anchor_lambda"] > 0 and interp["init"]["path"].endswith("gen-interp/seed0")
     blind_kinds = (
@@ -99,6 +102,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
             "mtbc",
             "mtbc-state",
             "mtbc-state-long",
+            "mtbc-state-wide",
             "gen-rel-state",
             "gen-state",
             "gen-state-interp",
@@ -108,13 +112,13 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     state_bank = json.loads((work / "banks" / "train-state+heldout-2" / "manifest.json").read_text())
     assert state_bank["cameras"] == ["state"] and "state" in state_bank["encoder"]["encoders"]
     for method in (m for m in methods if on_state(m)):
-        n = 0 if method in ("mtbc-state", "mtbc-state-long") else 2  # zero-shot: never saw the demos
+        n = 0 if method in ("mtbc-state", "mtbc-state-long", "mtbc-state-wide") else 2  # zero-shot
         run = json.loads((work / "runs" / method / f"reach-left-{n}-seed0" / "config.json").read_text())
         assert run["cameras"] == ["state"], method
         reads = not method.startswith(("bc-state", "mtbc-state")) or method.endswith("anchor")
         assert (run.get("bank_path") or "").endswith("train-state+heldout-2") == reads, method
     # a retrieval-off network anchored to the task's memory: the same weights, the memory for the anchor
-    for base in ("bc-state", "mtbc-state-ft", "mtbc-state-long-ft"):
+    for base in ("bc-state", "mtbc-state-ft", "mtbc-state-long-ft", "mtbc-state-wide-ft"):
         plain = json.loads((work / "runs" / base / "reach-left-2-seed0" / "config.json").read_text())
         anchored = json.loads(
             (work / "runs" / f"{base}-anchor" / "reach-left-2-seed0" / "config.json").read_text()
@@ -133,6 +137,17 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     }
     assert steps == {"mtbc-state": 4, "mtbc-state-long": 6}
     assert "mtbc-state-long-ft vs mtbc-state-ft" in text.replace("`", "")
+    # mtbc-state-wide: trained on wide_episodes (3) demos a training task, the training set's 2 first
+    from raea.datasets import open_dataset
+
+    train, wide = (open_dataset(work / "demos" / name) for name in ("train", "train-wide"))
+    assert len(wide) == 3 * len(train) // 2
+    ours = {e.episode_id: (e.seed, e.actions.tobytes()) for e in train}
+    theirs = {e.episode_id: (e.seed, e.actions.tobytes()) for e in wide}
+    assert {i: theirs[i] for i in ours} == ours and len(theirs) == len(wide)
+    net = json.loads((work / "mtbc-state-wide" / "seed0" / "config.json").read_text())
+    assert net["train"]["demos"].endswith("demos/train-wide") and net["train"]["steps"] == 4
+    assert "mtbc-state-wide-ft vs mtbc-state-ft" in text.replace("`", "")
     sees = json.loads((work / "runs" / "gen-state" / "reach-left-2-seed0" / "config.json").read_text())[
         "generator"
     ]

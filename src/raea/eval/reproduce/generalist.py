@@ -19,16 +19,17 @@ then every method rolls out from the same starts:
   copied) anchored at inference;
 - ``mtbc``: multi-task BC, zero-shot (it never saw the demos; evaluated once, N = 0); ``mtbc-ft``:
   fine-tuned on the N demos (``mtbc-state``, ``mtbc-state-ft``: the same on the state view;
-  ``mtbc-state-long``, ``-long-ft``: trained the preset's ``long_steps`` whatever ``--gen-steps`` says);
+  ``mtbc-state-long``, ``-long-ft``: trained the preset's ``long_steps`` whatever ``--gen-steps`` says;
+  ``mtbc-state-wide``, ``-wide-ft``: trained on ``wide_episodes`` demos a training task);
 - ``bc``: per-task BC on the N demos (the retrieval-off network of ``raea reproduce``); ``raea``:
   per-task RAEA retrieving from the training tasks' bank (the paper's rule);
 - ``play``: retrieve-and-play, the nearest fragment of the task's memory played (deterministic: one seed);
 - the ``-state`` methods: the same on the simulator state in place of the cameras (REGENT's input), with
   a bank of the state view; ``gen-state`` sees REGENT's inputs, ``gen-state-ft`` is it fine-tuned,
   ``gen-state-ft-long`` the same for as many steps as per-task BC trains, and the ``-anchor`` methods are
-  those runs (their weights copied) anchored at inference; ``bc-state-anchor``, ``mtbc-state-ft-anchor``
-  and ``mtbc-state-long-ft-anchor`` anchor retrieval-off networks to the task's memory (the control: anchoring
-  without a network that reads the memory).
+  those runs (their weights copied) anchored at inference; ``bc-state-anchor``, ``mtbc-state-ft-anchor``,
+  ``mtbc-state-long-ft-anchor`` and ``mtbc-state-wide-ft-anchor`` anchor retrieval-off networks to the
+  task's memory (the control: anchoring without a network that reads the memory).
 
 Settings are chosen on training-task validation (``--val-demos`` of the generalist, and tasks left out of
 it), never on the evaluation starts. Every stage resumes and skips finished work; runs go seed-major
@@ -65,6 +66,10 @@ from raea.eval.reproduce.generalist_presets import (
 from raea.sim.base import SuiteSpec, get_suite
 
 DONE = ".done"
+WIDE = "train-wide"
+"""The ``-wide`` network's training set under ``WORK/demos``: ``wide_episodes`` demos of each training task,
+the training set's own ``train_episodes`` first (the same episode seeds: episode ``j`` of a task is the
+same run in both)."""
 FINE_TUNED = (
     "gen-ft",
     "gen-state-ft",
@@ -72,6 +77,7 @@ FINE_TUNED = (
     "mtbc-ft",
     "mtbc-state-ft",
     "mtbc-state-long-ft",
+    "mtbc-state-wide-ft",
     *MULTITASK_BC,
 )
 """The methods that start from a generalist network and train it on the N demos (the zero-shot
@@ -148,9 +154,8 @@ def _log(message: str) -> None:
 
 
 def collect(g: Generalist) -> None:
-    """The training tasks' demos and validation demos, and each held-out task's N demos (resumable)."""
-    from raea.sim.collect import CollectCmd, run_collect
-
+    """The training tasks' demos and validation demos, each held-out task's N demos, and (for the
+    ``-wide`` network) the wide training set (resumable)."""
     spec, p = g.spec, g.preset
     todo = [
         (",".join(g.train_tasks), g.work / "demos" / "train", p.train_episodes, spec.seed_bases.bank),
@@ -158,17 +163,30 @@ def collect(g: Generalist) -> None:
     ]
     todo += [(t, g.demos_dir(t, n), n, spec.seed_bases.demos) for t in g.heldout for n in p.demos]
     for tasks, out, episodes, seed in todo:
-        if _done(g, out).exists():
-            continue
-        _log(
-            f"collect {tasks if len(tasks) < 60 else str(tasks.count(',') + 1) + ' tasks'} x {episodes} -> {out}"
-        )
-        cmd = CollectCmd(
-            spec.name, tasks, out, episodes=episodes, seed=seed, workers=g.workers, progress=False
-        )
-        if run_collect(cmd) != 0:
-            raise UserError(f"collection into {out} gave up on some episodes; see its summary above")
-        _mark(g, out)
+        _collect_into(g, tasks, out, episodes, seed)
+    if any(KIND.get(m) == "mtbc-state-wide" for m in p.methods):
+        wide = g.work / "demos" / WIDE
+        if not wide.exists():  # its first train_episodes a task are the training set's: copied, not run again
+            tmp = wide.with_name(wide.name + ".tmp")
+            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.copytree(g.work / "demos" / "train", tmp)
+            tmp.rename(wide)
+        _collect_into(g, ",".join(g.train_tasks), wide, p.wide_episodes, spec.seed_bases.bank)
+
+
+def _collect_into(g: Generalist, tasks: str, out: Path, episodes: int, seed: int) -> None:
+    """``raea collect`` of ``episodes`` a task into ``out`` (resumed where it stopped), unless done."""
+    from raea.sim.collect import CollectCmd, run_collect
+
+    if _done(g, out).exists():
+        return
+    _log(
+        f"collect {tasks if len(tasks) < 60 else str(tasks.count(',') + 1) + ' tasks'} x {episodes} -> {out}"
+    )
+    cmd = CollectCmd(g.spec.name, tasks, out, episodes=episodes, seed=seed, workers=g.workers, progress=False)
+    if run_collect(cmd) != 0:
+        raise UserError(f"collection into {out} gave up on some episodes; see its summary above")
+    _mark(g, out)
 
 
 def banks(g: Generalist) -> None:
@@ -232,6 +250,11 @@ def train_generalists(g: Generalist, seed: int, report: Path, threads: int | Non
             f"the same, {p.long_steps} steps",
             {**STATE, "k": 0, "steps": p.long_steps},
         ),
+        (
+            "mtbc-state-wide",
+            f"the same on {p.wide_episodes} demos a training task",
+            {**STATE, "k": 0, "demos": WIDE},
+        ),
         ("gen-rel-state", "gen-rel on the simulator state", {**RELATIVE, **STATE}),
         ("gen-state", "the generalist on REGENT's inputs (its state, no instruction)", SEES_STATE),
         (
@@ -264,7 +287,7 @@ def _train_network(g: Generalist, kind: str, seed: int, extra: dict[str, Any], t
     p, out = g.preset, g.generalist(kind, seed)
     options = {**p.gen, **extra, **({"threads": threads} if threads else {})}
     cmd = TrainCmd(
-        demos=g.work / "demos" / "train",
+        demos=g.work / "demos" / options.pop("demos", "train"),
         out=out,
         bank=None if kind in MULTITASK_BC else g.bank(state=on_state(kind)),
         seed=seed,

@@ -57,6 +57,12 @@ METHODS: dict[str, str] = {
     ),
     "mtbc-state-long-ft": "mtbc-state-long fine-tuned on the N demos (as mtbc-state-ft)",
     "mtbc-state-long-ft-anchor": "mtbc-state-long-ft anchored at inference to the task's memory",
+    "mtbc-state-wide": (
+        "mtbc-state trained on the preset's wide_episodes demos per training task (the issue's 50) in place "
+        "of train_episodes (20), the same steps, zero-shot"
+    ),
+    "mtbc-state-wide-ft": "mtbc-state-wide fine-tuned on the N demos (as mtbc-state-ft)",
+    "mtbc-state-wide-ft-anchor": "mtbc-state-wide-ft anchored at inference to the task's memory",
     "bc-state": "per-task BC on the N demos' states",
     "bc-state-anchor": "bc-state anchored at inference to the task's memory of the N demos (the same weights)",
     "play-state": "retrieve-and-play by the state's distance (REGENT's 1-nearest-neighbour baseline)",
@@ -89,6 +95,8 @@ KIND: dict[str, str] = {
     "mtbc-state-ft": "mtbc-state",
     "mtbc-state-long": "mtbc-state-long",
     "mtbc-state-long-ft": "mtbc-state-long",
+    "mtbc-state-wide": "mtbc-state-wide",
+    "mtbc-state-wide-ft": "mtbc-state-wide",
 }
 """Method -> the generalist network it runs (trained once per seed under ``WORK/KIND/seedS``)."""
 
@@ -98,6 +106,7 @@ ANCHORED: dict[str, str] = {
     "gen-state-ft-long-anchor": "gen-state-ft-long",
     "mtbc-state-ft-anchor": "mtbc-state-ft",
     "mtbc-state-long-ft-anchor": "mtbc-state-long-ft",
+    "mtbc-state-wide-ft-anchor": "mtbc-state-wide-ft",
     "bc-state-anchor": "bc-state",
 }
 """Method -> the method whose run it is, anchored at inference (lambda: its view's interpolation lambda,
@@ -106,13 +115,22 @@ differ by the anchoring alone. A retrieval-off run (``bc-state``, ``mtbc-state-f
 the task's N demos to anchor to: its network still retrieves nothing, which separates what anchoring to
 the memory gives from what a network that reads the memory gives."""
 
-MULTITASK_BC = ("mtbc", "mtbc-state", "mtbc-state-long")
+MULTITASK_BC = ("mtbc", "mtbc-state", "mtbc-state-long", "mtbc-state-wide")
 """The retrieval-off networks (multi-task BC), and their zero-shot methods: they never see the N demos, so
 each is evaluated once per seed (N = 0)."""
 
-ON_REQUEST = ("mtbc-state-long", "mtbc-state-long-ft", "mtbc-state-long-ft-anchor")
+ON_REQUEST = (
+    "mtbc-state-long",
+    "mtbc-state-long-ft",
+    "mtbc-state-long-ft-anchor",
+    "mtbc-state-wide",
+    "mtbc-state-wide-ft",
+    "mtbc-state-wide-ft-anchor",
+)
 """Methods left out of the paper preset's default set (run them with ``--methods``): at the preset's own
-``gen_steps`` (20,000) they repeat ``mtbc-state``; they differ only where ``--gen-steps`` shortens it."""
+``gen_steps`` (20,000) the ``-long`` ones repeat ``mtbc-state``, they differ only where ``--gen-steps``
+shortens it; the ``-wide`` ones need ``wide_episodes`` demos of every training task collected (1,350
+episodes more than the rest of the comparison, about 25 minutes on 2 cores)."""
 
 LONG_FINE_TUNE = ("gen-state-ft-long",)
 """The fine-tuned methods that train ``task_steps`` steps (per-task BC's budget) rather than ``ft_steps``."""
@@ -121,6 +139,7 @@ VARIANT_OF: dict[str, str] = {
     **ANCHORED,
     "gen-state-ft-long": "gen-state-ft",
     "mtbc-state-long-ft": "mtbc-state-ft",
+    "mtbc-state-wide-ft": "mtbc-state-ft",
 }
 """Method -> the method it differs from by one change; the report pairs the two, from the same starts."""
 
@@ -167,6 +186,9 @@ class GeneralistPreset:
     Attributes:
         train_tasks, heldout_tasks: task sets of the suite (training tasks; held-out, evaluated tasks).
         train_episodes: demos per training task; val_episodes: validation demos per training task.
+        wide_episodes: demos per training task of the ``-wide`` network (``mtbc-state-wide``), which
+            trains on them in place of ``train_episodes``: the first ``train_episodes`` of them are the
+            training set's own (the same episode seeds), the rest are more of the same tasks.
         demos: the N of each held-out task placed in memory, one comparison each.
         train_seeds: training seeds of every trained method.
         rollouts: rollouts per (method, task, N, seed) cell, from the same starts for every method.
@@ -197,6 +219,7 @@ class GeneralistPreset:
     rollouts: int
     methods: tuple[str, ...]
     gen: Mapping[str, Any] = field(default_factory=dict)
+    wide_episodes: int = 50
     gen_steps: int = 20_000
     long_steps: int = 20_000
     ft_steps: int = 300
@@ -230,6 +253,7 @@ PRESETS: dict[str, GeneralistPreset] = {
         heldout_tasks="regent5",
         train_episodes=10,
         val_episodes=1,
+        wide_episodes=25,
         demos=(1, 5),
         train_seeds=(0,),
         rollouts=10,
@@ -256,6 +280,7 @@ PRESETS: dict[str, GeneralistPreset] = {
         heldout_tasks="smoke",
         train_episodes=2,
         val_episodes=1,
+        wide_episodes=3,
         demos=(1, 2),
         train_seeds=(0,),
         rollouts=2,
