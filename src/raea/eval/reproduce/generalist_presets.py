@@ -130,7 +130,7 @@ ON_REQUEST = (
 """Methods left out of the paper preset's default set (run them with ``--methods``): at the preset's own
 ``gen_steps`` (20,000) the ``-long`` ones repeat ``mtbc-state``, they differ only where ``--gen-steps``
 shortens it; the ``-wide`` ones need ``wide_episodes`` demos of every training task collected (1,350
-episodes more than the rest of the comparison, about 25 minutes on 2 cores)."""
+episodes more than the rest of the comparison, about half an hour on 2 cores)."""
 
 LONG_FINE_TUNE = ("gen-state-ft-long",)
 """The fine-tuned methods that train ``task_steps`` steps (per-task BC's budget) rather than ``ft_steps``."""
