@@ -12,10 +12,15 @@ BC on the same N demos (``bc-state``) is the reference. Every network, run and r
 
 The candidates are the comparison's own ``mtbc-state`` (20 demos a training task) and ``mtbc-state-wide``
 (50), whose order the evaluation knows (``mtbc-state-wide-ft`` - ``mtbc-state-ft``: -5.6 and -5.1 points at
-N = 1 and 3): a validation that is to choose settings must first give that order.
+N = 1 and 3): a validation that is to choose settings must first give that order. Tasks that per-task BC
+solves always or never cannot give it; ``--screen`` finds the ones that can (per-task BC alone on every
+training task, from starts no validation uses) and prints them for ``--tasks``.
 
     python benchmarks/transfer_validation.py --work out/generalist/cmp --scratch out/transfer-val \
         --out benchmarks/results/transfer_validation_state.json
+    python benchmarks/transfer_validation.py --pool seed0.json,seed1.json --out pooled.json  # seeds pooled
+    python benchmarks/transfer_validation.py --screen --rollouts 10 --work out/generalist/cmp \
+        --scratch out/transfer-val --out benchmarks/results/transfer_validation_screen.json
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from hashlib import sha1
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -87,40 +93,20 @@ def _star(args: tuple) -> None:
     fn(*rest)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--work", type=Path, required=True, help="the generalist comparison's work folder")
-    ap.add_argument("--scratch", type=Path, required=True, help="where the networks, demos and runs go")
-    ap.add_argument("--out", type=Path, required=True, help="the result (JSON)")
-    ap.add_argument("--tasks", default=VALIDATION_TASKS, help="the training tasks left out, fine-tuned on")
-    ap.add_argument("--demos", default="1,3", help="the N of the fine-tune, comma-separated")
-    ap.add_argument("--rollouts", type=int, default=30, help="validation rollouts per task, N and method")
-    ap.add_argument("--seed", type=int, default=0, help="the training seed")
-    ap.add_argument("--steps", type=int, default=4000, help="pretraining steps (the comparison's)")
-    ap.add_argument("--workers", type=int, default=2)
-    a = ap.parse_args()
+SCREEN_START = 1000
+"""The screen's rollouts start at this index of the validation starts: past any ``--rollouts``, never reused."""
+SCREEN_BAND = (0.2, 0.6)
+"""A task is informative when per-task BC's screen success, averaged over the N, lies in this band."""
 
-    from raea.datasets import open_dataset
-    from raea.eval.rollout import rollout_from_seeds, validation_seeds
+
+def _collect_demos(scratch: Path, tasks: list[str], ns: list[int]) -> dict[tuple[str, int], Path]:
+    """The first n demos of each task's training collection (the same seeds), once."""
     from raea.sim.base import get_suite
     from raea.sim.collect import CollectCmd, run_collect
 
     spec = get_suite("metaworld")
-    tasks = spec.resolve_tasks(a.tasks)
-    ns = [int(n) for n in a.demos.split(",")]
-    if not 1 <= a.rollouts <= 1000 or not all(1 <= n <= 20 for n in ns) or not 1 <= a.steps <= 100_000:
-        raise SystemExit("--rollouts must be in 1..1000, every N in 1..20 and --steps in 1..100000")
-    missing = [d for d in CANDIDATES.values() if not (a.work / "demos" / d / "meta" / "info.json").exists()]
-    if missing:
-        raise SystemExit(f"{a.work}/demos lacks {missing}: run the comparison's -wide methods first")
-    t0 = time.time()
-    nets = {c: a.scratch / "networks" / f"{c}-seed{a.seed}" for c in CANDIDATES}
-    jobs = [(_pretrain, a.work, nets[c], d, ",".join(tasks), a.seed, a.steps) for c, d in CANDIDATES.items()]
-    with get_context("spawn").Pool(a.workers) as pool:
-        pool.map(_star, jobs, chunksize=1)
-    print(f"pretrained ({time.time() - t0:.0f} s)", flush=True)
-    demos = {(t, n): a.scratch / "demos" / f"{t}-{n}" for t in tasks for n in ns}
-    for (t, n), d in demos.items():  # the first n demos of the training collection (the same seeds)
+    demos = {(t, n): scratch / "demos" / f"{t}-{n}" for t in tasks for n in ns}
+    for (t, n), d in demos.items():
         if not (d / ".done").exists():
             cmd = CollectCmd(
                 "metaworld", t, d, episodes=n, seed=spec.seed_bases.bank, workers=1, progress=False
@@ -128,37 +114,98 @@ def main() -> None:
             if run_collect(cmd) != 0:
                 raise SystemExit(f"collection of {t} x {n} failed")
             (d / ".done").write_text("")
-    methods = {f"{c}-ft": nets[c] for c in CANDIDATES} | {"bc-state": None}
-    runs = {(m, t, n): a.scratch / "runs" / f"{m}-{t}-{n}-seed{a.seed}" for m in methods for t, n in demos}
-    jobs = [(_fine_tune, demos[t, n], run, methods[m], a.seed) for (m, t, n), run in runs.items()]
-    with get_context("spawn").Pool(a.workers) as pool:
+    return demos
+
+
+def _pool_map(jobs: list[tuple], workers: int) -> None:
+    with get_context("spawn").Pool(workers) as pool:
         pool.map(_star, jobs, chunksize=1)
+
+
+def _roll(runs: dict[tuple[str, str, int], Path], starts: dict[str, list[int]], workers: int, t0: float):
+    from raea.eval.rollout import rollout_from_seeds
+
+    outcomes: dict[str, dict[str, dict[str, list[bool]]]] = {}
+    for (m, t, n), run in runs.items():
+        recs = rollout_from_seeds(run, t, starts[t], workers=workers, task_in_bank=True)
+        hits = outcomes.setdefault(m, {}).setdefault(str(n), {})[t] = [bool(r.success) for r in recs]
+        print(f"{m} {t} N={n}: {sum(hits)}/{len(hits)} ({time.time() - t0:.0f} s)", flush=True)
+    return outcomes
+
+
+def screen(a: argparse.Namespace, ns: list[int], t0: float) -> dict[str, Any]:
+    """Per-task BC alone on every training task, from starts no validation uses: which tasks inform.
+
+    A task at BC's ceiling or floor cannot tell two pretrained networks apart; the rule (fixed before any
+    screen ran) keeps the tasks whose BC success, averaged over the N, lies in :data:`SCREEN_BAND`, and
+    takes the five nearest the band's middle (ties in task order).
+    """
+    from raea.datasets import open_dataset
+    from raea.eval.reproduce.generalist_presets import PRESETS
+    from raea.eval.rollout import validation_seeds
+    from raea.sim.base import get_suite
+
+    spec = get_suite("metaworld")
+    tasks = spec.resolve_tasks(PRESETS["paper"].train_tasks)
+    demos = _collect_demos(a.scratch, tasks, ns)
+    runs = {("bc-state", t, n): a.scratch / "runs" / f"bc-state-{t}-{n}-seed{a.seed}" for t, n in demos}
+    _pool_map([(_fine_tune, demos[t, n], run, None, a.seed) for (_, t, n), run in runs.items()], a.workers)
+    print(f"trained ({time.time() - t0:.0f} s)", flush=True)
+    base = open_dataset(a.work / "demos" / "val").raea["fingerprint"]["seed"]
+    end = SCREEN_START + a.rollouts
+    starts = {t: validation_seeds(spec, t, end, base)[SCREEN_START:] for t in tasks}
+    outcomes = _roll(runs, starts, a.workers, t0)["bc-state"]
+    rate = {t: sum(sum(outcomes[str(n)][t]) for n in ns) / (len(ns) * a.rollouts) for t in tasks}
+    lo, hi = SCREEN_BAND
+    inside = [t for t in tasks if lo <= rate[t] <= hi]
+    chosen = sorted(inside, key=lambda t: (abs(rate[t] - (lo + hi) / 2), tasks.index(t)))[:5]
+    return {
+        "screen": True,
+        "demos": ns,
+        "rollouts": a.rollouts,
+        "seed": a.seed,
+        "seed_base": base,
+        "starts_from": SCREEN_START,
+        "band": list(SCREEN_BAND),
+        "rate": rate,
+        "outcomes": outcomes,
+        "chosen": ",".join(sorted(chosen, key=tasks.index)),
+        "seconds": time.time() - t0,
+    }
+
+
+def validate(a: argparse.Namespace, ns: list[int], t0: float) -> dict[str, Any]:
+    from raea.datasets import open_dataset
+    from raea.eval.rollout import validation_seeds
+    from raea.sim.base import get_suite
+
+    spec = get_suite("metaworld")
+    tasks = spec.resolve_tasks(a.tasks)
+    missing = [d for d in CANDIDATES.values() if not (a.work / "demos" / d / "meta" / "info.json").exists()]
+    if missing:
+        raise SystemExit(f"{a.work}/demos lacks {missing}: run the comparison's -wide methods first")
+    # networks pretrained without other tasks are other networks, and so are their fine-tunes
+    default = tasks == spec.resolve_tasks(VALIDATION_TASKS)
+    tag = "" if default else "-" + sha1(",".join(tasks).encode()).hexdigest()[:8]
+    nets = {c: a.scratch / "networks" / f"{c}-seed{a.seed}{tag}" for c in CANDIDATES}
+    jobs = [(_pretrain, a.work, nets[c], d, ",".join(tasks), a.seed, a.steps) for c, d in CANDIDATES.items()]
+    _pool_map(jobs, a.workers)
+    print(f"pretrained ({time.time() - t0:.0f} s)", flush=True)
+    demos = _collect_demos(a.scratch, tasks, ns)
+    methods = {f"{c}-ft": nets[c] for c in CANDIDATES} | {"bc-state": None}
+    runs = {
+        (m, t, n): a.scratch / "runs" / f"{m}-{t}-{n}-seed{a.seed}{tag if methods[m] else ''}"
+        for m in methods
+        for t, n in demos
+    }
+    _pool_map(
+        [(_fine_tune, demos[t, n], run, methods[m], a.seed) for (m, t, n), run in runs.items()],
+        a.workers,
+    )
     print(f"fine-tuned ({time.time() - t0:.0f} s)", flush=True)
     base = open_dataset(a.work / "demos" / "val").raea["fingerprint"]["seed"]
     starts = {t: validation_seeds(spec, t, a.rollouts, base) for t in tasks}
-    outcomes: dict[str, dict[str, dict[str, list[bool]]]] = {}
-    for (m, t, n), run in runs.items():
-        recs = rollout_from_seeds(run, t, starts[t], workers=a.workers, task_in_bank=True)
-        outcomes.setdefault(m, {}).setdefault(str(n), {})[t] = [bool(r.success) for r in recs]
-        print(
-            f"{m} {t} N={n}: {sum(outcomes[m][str(n)][t])}/{a.rollouts} ({time.time() - t0:.0f} s)",
-            flush=True,
-        )
-    summary: dict[str, Any] = {}
-    for n in map(str, ns):
-        row: dict[str, Any] = {m: sum(sum(v) for v in outcomes[m][n].values()) for m in methods}
-        for m in (x for x in methods if x != "bc-state"):
-            for other in (x for x in methods if x != m):
-                pairs = [
-                    (x, y)
-                    for t in tasks
-                    for x, y in zip(outcomes[m][n][t], outcomes[other][n][t], strict=True)
-                ]
-                row[f"{m} vs {other}: won alone"] = [
-                    sum(x and not y for x, y in pairs),
-                    sum(y and not x for x, y in pairs),
-                ]
-        summary[n] = row
+    outcomes = _roll(runs, starts, a.workers, t0)
     result = {
         "tasks": tasks,
         "demos": ns,
@@ -168,12 +215,71 @@ def main() -> None:
         "seed_base": base,
         "of": a.rollouts * len(tasks),
         "outcomes": outcomes,
-        "summary": summary,
         "seconds": time.time() - t0,
     }
+    return result | {"summary": pool([result])}
+
+
+def pool(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Results pooled (seeds of one task set, or several task sets): each paired difference, its interval
+    and McNemar's p."""
+    from raea.eval.stats import mcnemar_exact, paired_difference_interval
+
+    keys = {(tuple(r["demos"]), r["rollouts"], r["steps"]) + tuple(r["outcomes"]) for r in results}
+    runs = {(tuple(r["tasks"]), r["seed"]) for r in results}
+    if len(keys) != 1 or len(runs) != len(results):
+        raise SystemExit(
+            f"--pool takes one N, rollouts, steps and methods, no (tasks, seed) twice, got {keys}"
+        )
+    methods = list(results[0]["outcomes"])
+    tasks = list(dict.fromkeys(t for r in results for t in r["tasks"]))
+    out: dict[str, Any] = {"seeds": sorted({r["seed"] for r in results}), "tasks": tasks}
+    for n in map(str, results[0]["demos"]):
+        cell = {m: [x for r in results for t in r["tasks"] for x in r["outcomes"][m][n][t]] for m in methods}
+        row: dict[str, Any] = {m: f"{sum(v)}/{len(v)}" for m, v in cell.items()}
+        for i, m in enumerate(methods):
+            for other in methods[i + 1 :]:
+                a, b = cell[m], cell[other]
+                only_a = sum(x and not y for x, y in zip(a, b, strict=True))
+                only_b = sum(y and not x for x, y in zip(a, b, strict=True))
+                both = sum(x and y for x, y in zip(a, b, strict=True))
+                lo, hi = paired_difference_interval(both, only_a, only_b, len(a) - both - only_a - only_b)
+                d = (only_a - only_b) / len(a)
+                row[f"{m} - {other}"] = (
+                    f"{100 * d:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] "
+                    f"({only_a} / {only_b}, p = {mcnemar_exact(only_a, only_b):.3g})"
+                )
+        out[n] = row
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--work", type=Path, help="the generalist comparison's work folder")
+    ap.add_argument("--scratch", type=Path, help="where the networks, demos and runs go")
+    ap.add_argument("--out", type=Path, required=True, help="the result (JSON)")
+    ap.add_argument("--pool", default="", help="comma-separated results of seeds to pool (nothing is run)")
+    ap.add_argument("--tasks", default=VALIDATION_TASKS, help="the training tasks left out, fine-tuned on")
+    ap.add_argument("--screen", action="store_true", help="per-task BC on every training task: pick --tasks")
+    ap.add_argument("--demos", default="1,3", help="the N of the fine-tune, comma-separated")
+    ap.add_argument("--rollouts", type=int, default=30, help="validation rollouts per task, N and method")
+    ap.add_argument("--seed", type=int, default=0, help="the training seed")
+    ap.add_argument("--steps", type=int, default=4000, help="pretraining steps (the comparison's)")
+    ap.add_argument("--workers", type=int, default=2)
+    a = ap.parse_args()
+    ns = [int(n) for n in a.demos.split(",")]
+    if not 1 <= a.rollouts <= 1000 or not all(1 <= n <= 20 for n in ns) or not 1 <= a.steps <= 100_000:
+        raise SystemExit("--rollouts must be in 1..1000, every N in 1..20 and --steps in 1..100000")
+    t0 = time.time()
+    if a.pool:
+        result = pool([json.loads(Path(f).read_text()) for f in a.pool.split(",")])
+    elif a.work is None or a.scratch is None:
+        raise SystemExit("--work and --scratch are needed unless --pool")
+    else:
+        result = screen(a, ns, t0) if a.screen else validate(a, ns, t0)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(json.dumps(summary, indent=1))
+    print(json.dumps({k: v for k, v in result.items() if k not in ("outcomes", "rate")}, indent=1))
 
 
 if __name__ == "__main__":
