@@ -32,6 +32,28 @@ VALIDATION_TASKS = "door-close-v3,drawer-open-v3,peg-insert-side-v3,pick-place-v
 """The five training tasks the generalist's settings were validated on (BENCHMARKS.md)."""
 
 
+def collect_first_demos(
+    scratch: Path, tasks: list[str], ns: list[int], workers: int = 1
+) -> dict[tuple[str, int], Path]:
+    """The first n demos of each task's training collection (the same seeds) under ``scratch/demos``, once:
+    a folder without its ``.done`` mark (a cut-off collection) is collected again from scratch."""
+    from raea.sim.base import get_suite
+    from raea.sim.collect import CollectCmd, run_collect
+
+    spec = get_suite("metaworld")
+    demos = {(t, n): scratch / "demos" / f"{t}-{n}" for t in tasks for n in ns}
+    for (t, n), d in demos.items():
+        if not (d / ".done").exists():
+            shutil.rmtree(d, ignore_errors=True)
+            cmd = CollectCmd(
+                "metaworld", t, d, episodes=n, seed=spec.seed_bases.bank, workers=workers, progress=False
+            )
+            if run_collect(cmd) != 0:
+                raise SystemExit(f"collection of {t} x {n} failed")
+            (d / ".done").write_text("")
+    return demos
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, required=True, help="the generalist comparison's work folder")
@@ -53,7 +75,6 @@ def main() -> None:
     from raea.eval.rollout import rollout_from_seeds, validation_seeds
     from raea.policy.scope import distance_scale
     from raea.sim.base import get_suite
-    from raea.sim.collect import CollectCmd, run_collect
     from raea.train.commands import TrainCmd, run_training
 
     spec, preset = get_suite("metaworld"), PRESETS["paper"]
@@ -70,22 +91,7 @@ def main() -> None:
     result: dict = {"tasks": tasks, "rollouts": a.rollouts, "seed_base": base, "by_n": {}}
     t0 = time.time()
     for n in ns:
-        demos = {t: a.scratch / "demos" / f"{t}-{n}" for t in tasks}
-        for t, d in demos.items():  # the first n demos of the training collection (the same seeds)
-            if not (d / ".done").exists():
-                shutil.rmtree(d, ignore_errors=True)
-                cmd = CollectCmd(
-                    "metaworld",
-                    t,
-                    d,
-                    episodes=n,
-                    seed=spec.seed_bases.bank,
-                    workers=a.workers,
-                    progress=False,
-                )
-                if run_collect(cmd) != 0:
-                    raise SystemExit(f"collection of {t} x {n} failed")
-                (d / ".done").write_text("")
+        demos = {t: d for (t, _), d in collect_first_demos(a.scratch, tasks, [n], a.workers).items()}
         bank = a.scratch / "banks" / f"state-{n}"
         if not (bank / "manifest.json").exists():
             shutil.rmtree(bank, ignore_errors=True)

@@ -33,7 +33,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from anchor_validation import VALIDATION_TASKS
+from anchor_validation import VALIDATION_TASKS, collect_first_demos
 
 CANDIDATES = {"mtbc-state": "train", "mtbc-state-wide": "train-wide"}
 """Candidate network -> its pretraining demos under the comparison's ``WORK/demos``."""
@@ -99,24 +99,6 @@ SCREEN_BAND = (0.2, 0.6)
 """A task is informative when per-task BC's screen success, averaged over the N, lies in this band."""
 
 
-def _collect_demos(scratch: Path, tasks: list[str], ns: list[int]) -> dict[tuple[str, int], Path]:
-    """The first n demos of each task's training collection (the same seeds), once."""
-    from raea.sim.base import get_suite
-    from raea.sim.collect import CollectCmd, run_collect
-
-    spec = get_suite("metaworld")
-    demos = {(t, n): scratch / "demos" / f"{t}-{n}" for t in tasks for n in ns}
-    for (t, n), d in demos.items():
-        if not (d / ".done").exists():
-            cmd = CollectCmd(
-                "metaworld", t, d, episodes=n, seed=spec.seed_bases.bank, workers=1, progress=False
-            )
-            if run_collect(cmd) != 0:
-                raise SystemExit(f"collection of {t} x {n} failed")
-            (d / ".done").write_text("")
-    return demos
-
-
 def _pool_map(jobs: list[tuple], workers: int) -> None:
     with get_context("spawn").Pool(workers) as pool:
         pool.map(_star, jobs, chunksize=1)
@@ -147,7 +129,7 @@ def screen(a: argparse.Namespace, ns: list[int], t0: float) -> dict[str, Any]:
 
     spec = get_suite("metaworld")
     tasks = spec.resolve_tasks(PRESETS["paper"].train_tasks)
-    demos = _collect_demos(a.scratch, tasks, ns)
+    demos = collect_first_demos(a.scratch, tasks, ns)
     runs = {("bc-state", t, n): a.scratch / "runs" / f"bc-state-{t}-{n}-seed{a.seed}" for t, n in demos}
     _pool_map([(_fine_tune, demos[t, n], run, None, a.seed) for (_, t, n), run in runs.items()], a.workers)
     print(f"trained ({time.time() - t0:.0f} s)", flush=True)
@@ -191,7 +173,7 @@ def validate(a: argparse.Namespace, ns: list[int], t0: float) -> dict[str, Any]:
     jobs = [(_pretrain, a.work, nets[c], d, ",".join(tasks), a.seed, a.steps) for c, d in CANDIDATES.items()]
     _pool_map(jobs, a.workers)
     print(f"pretrained ({time.time() - t0:.0f} s)", flush=True)
-    demos = _collect_demos(a.scratch, tasks, ns)
+    demos = collect_first_demos(a.scratch, tasks, ns)
     methods = {f"{c}-ft": nets[c] for c in CANDIDATES} | {"bc-state": None}
     runs = {
         (m, t, n): a.scratch / "runs" / f"{m}-{t}-{n}-seed{a.seed}{tag if methods[m] else ''}"
