@@ -37,6 +37,9 @@ from anchor_validation import VALIDATION_TASKS, collect_first_demos
 
 CANDIDATES = {"mtbc-state": "train", "mtbc-state-wide": "train-wide"}
 """Candidate network -> its pretraining demos under the comparison's ``WORK/demos``."""
+RECIPES = {"mtbc-state-ft-rehearse": "mtbc-state"}
+"""Fine-tune recipes besides ``mtbc-state-ft``'s (``--extend``) -> the candidate network they fine-tune:
+``-rehearse`` is ``mtbc-state-ft-rehearse``'s recipe (the pretraining's tasks rehearsed)."""
 
 
 def _pretrain(work: Path, out: Path, demos: str, exclude: str, seed: int, steps: int) -> None:
@@ -61,9 +64,10 @@ def _pretrain(work: Path, out: Path, demos: str, exclude: str, seed: int, steps:
     )
 
 
-def _fine_tune(demos: Path, out: Path, init: Path | None, seed: int) -> None:
-    """``mtbc-state-ft``'s fine-tune of ``init`` on ``demos``, or (``init`` None) ``bc-state``'s training."""
-    from raea.eval.reproduce.generalist_presets import PRESETS, STATE
+def _fine_tune(demos: Path, out: Path, init: Path | None, seed: int, rehearse: Path | None = None) -> None:
+    """``mtbc-state-ft``'s fine-tune of ``init`` on ``demos`` (with ``rehearse``: ``mtbc-state-ft-rehearse``'s,
+    those demos rehearsed), or (``init`` None) ``bc-state``'s training."""
+    from raea.eval.reproduce.generalist_presets import PRESETS, STATE, fine_tune_options
     from raea.train.commands import TrainCmd, run_training
 
     if (out / "config.json").exists():
@@ -73,16 +77,15 @@ def _fine_tune(demos: Path, out: Path, init: Path | None, seed: int) -> None:
     if init is None:
         cmd = TrainCmd(demos=demos, out=out, k=0, steps=p.task_steps, method="bc-state", **STATE, **common)
     else:
+        method = "mtbc-state-ft-rehearse" if rehearse else "mtbc-state-ft"
         cmd = TrainCmd(
             demos=demos,
             out=out,
             init=init,
-            steps=p.ft_steps,
-            lr=p.ft_lr,
             retrieval_scope="all",
             batch_size=int(p.gen.get("batch_size", 32)),
-            checkpoint_every=p.ft_steps,
-            method="mtbc-state-ft",
+            method=method,
+            **fine_tune_options(p, method, rehearse),
             **common,
         )
     run_training(cmd)
@@ -175,19 +178,29 @@ def validate(a: argparse.Namespace, ns: list[int], t0: float) -> dict[str, Any]:
     print(f"pretrained ({time.time() - t0:.0f} s)", flush=True)
     demos = collect_first_demos(a.scratch, tasks, ns)
     methods = {f"{c}-ft": nets[c] for c in CANDIDATES} | {"bc-state": None}
+    earlier: dict[str, Any] = {}
+    if a.extend is not None:  # the earlier result's methods are kept, the recipes added on the same starts
+        earlier = json.loads(a.extend.read_text())
+        if (earlier["tasks"], earlier["seed"], earlier["demos"]) != (tasks, a.seed, ns):
+            raise SystemExit(f"--extend {a.extend}: another task set, seed or N")
+        methods = {r: nets[c] for r, c in RECIPES.items() if r not in earlier["outcomes"]}
+    rehearse = a.work / "demos" / CANDIDATES["mtbc-state"]
     runs = {
         (m, t, n): a.scratch / "runs" / f"{m}-{t}-{n}-seed{a.seed}{tag if methods[m] else ''}"
         for m in methods
         for t, n in demos
     }
     _pool_map(
-        [(_fine_tune, demos[t, n], run, methods[m], a.seed) for (m, t, n), run in runs.items()],
+        [
+            (_fine_tune, demos[t, n], run, methods[m], a.seed, rehearse if m in RECIPES else None)
+            for (m, t, n), run in runs.items()
+        ],
         a.workers,
     )
     print(f"fine-tuned ({time.time() - t0:.0f} s)", flush=True)
     base = open_dataset(a.work / "demos" / "val").raea["fingerprint"]["seed"]
     starts = {t: validation_seeds(spec, t, a.rollouts, base) for t in tasks}
-    outcomes = _roll(runs, starts, a.workers, t0)
+    outcomes = earlier.get("outcomes", {}) | _roll(runs, starts, a.workers, t0)
     result = {
         "tasks": tasks,
         "demos": ns,
@@ -197,7 +210,7 @@ def validate(a: argparse.Namespace, ns: list[int], t0: float) -> dict[str, Any]:
         "seed_base": base,
         "of": a.rollouts * len(tasks),
         "outcomes": outcomes,
-        "seconds": time.time() - t0,
+        "seconds": time.time() - t0 + earlier.get("seconds", 0.0),
     }
     return result | {"summary": pool([result])}
 
@@ -242,6 +255,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True, help="the result (JSON)")
     ap.add_argument("--pool", default="", help="comma-separated results of seeds to pool (nothing is run)")
     ap.add_argument("--tasks", default=VALIDATION_TASKS, help="the training tasks left out, fine-tuned on")
+    ap.add_argument(
+        "--extend", type=Path, help="an earlier result: add RECIPES' fine-tunes to it (same starts)"
+    )
     ap.add_argument("--screen", action="store_true", help="per-task BC on every training task: pick --tasks")
     ap.add_argument("--demos", default="1,3", help="the N of the fine-tune, comma-separated")
     ap.add_argument("--rollouts", type=int, default=30, help="validation rollouts per task, N and method")

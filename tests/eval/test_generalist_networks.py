@@ -69,3 +69,24 @@ def test_the_long_network_keeps_its_steps_where_gen_steps_shortens_the_others(tm
     assert paper.long_steps == 20_000
     # the wide network alone trains on the wide training set, for the others' steps
     assert demos == {"mtbc-state": "train", "mtbc-state-long": "train", "mtbc-state-wide": G.WIDE}
+
+
+def test_fine_tune_options_rehearse_for_twice_the_steps() -> None:
+    import pytest
+
+    from raea.eval.reproduce.generalist_presets import fine_tune_options
+
+    p = PRESETS["paper"]
+    assert fine_tune_options(p, "mtbc-state-ft") == {"steps": 300, "lr": 3e-4, "checkpoint_every": 300}
+    assert fine_tune_options(p, "mtbc-state")["steps"] == 0
+    assert fine_tune_options(p, "gen-state-ft-long")["steps"] == p.task_steps
+    rehearsed = fine_tune_options(p, "mtbc-state-ft-rehearse", tmp := G.Path("train"))
+    assert rehearsed == {
+        "steps": 600,
+        "lr": 3e-4,
+        "checkpoint_every": 600,
+        "rehearse": tmp,
+        "rehearse_fraction": 0.5,
+    }
+    with pytest.raises(ValueError, match="rehearses"):
+        fine_tune_options(p, "mtbc-state-ft-rehearse")

@@ -51,6 +51,8 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         "mtbc-state",
         "mtbc-state-ft",
         "mtbc-state-ft-anchor",
+        "mtbc-state-ft-rehearse",
+        "mtbc-state-ft-rehearse-anchor",
         "mtbc-state-long",
         "mtbc-state-long-ft",
         "mtbc-state-long-ft-anchor",
@@ -72,7 +74,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         gen["num_demos"] == 2 and gen["memory_tasks"] == ["reach-left"] and gen["retrieval_scope"] == "task"
     )
     cells = list((report / "cells").rglob("*.json"))
-    assert len(cells) == 2 * 31 + 4 + 2  # 31 methods at each N, zero-shot MT-BC (4 networks) once, references
+    assert len(cells) == 2 * 33 + 4 + 2  # 33 methods at each N, zero-shot MT-BC (4 networks) once, references
     interp = json.loads((work / "runs" / "gen-interp" / "reach-left-2-seed0" / "config.json").read_text())
     assert interp["generator"]["anchor_lambda"] > 0 and interp["init"]["path"].endswith("gen-interp/seed0")
     blind_kinds = (
@@ -118,7 +120,13 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         reads = not method.startswith(("bc-state", "mtbc-state")) or method.endswith("anchor")
         assert (run.get("bank_path") or "").endswith("train-state+heldout-2") == reads, method
     # a retrieval-off network anchored to the task's memory: the same weights, the memory for the anchor
-    for base in ("bc-state", "mtbc-state-ft", "mtbc-state-long-ft", "mtbc-state-wide-ft"):
+    for base in (
+        "bc-state",
+        "mtbc-state-ft",
+        "mtbc-state-ft-rehearse",
+        "mtbc-state-long-ft",
+        "mtbc-state-wide-ft",
+    ):
         plain = json.loads((work / "runs" / base / "reach-left-2-seed0" / "config.json").read_text())
         anchored = json.loads(
             (work / "runs" / f"{base}-anchor" / "reach-left-2-seed0" / "config.json").read_text()
@@ -130,6 +138,13 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     assert text.replace("`", "").count("N = 2: bc-state-anchor vs bc-state ") == 1  # BC is its own base
     mtbc_ft = json.loads((work / "runs" / "mtbc-state-ft" / "reach-left-2-seed0" / "config.json").read_text())
     assert mtbc_ft["init"]["path"].endswith("mtbc-state/seed0") and mtbc_ft["generator"]["use_instruction"]
+    # mtbc-state-ft-rehearse: the same fine-tune, twice the steps, half of each batch the training tasks'
+    rehearsed = json.loads(
+        (work / "runs" / "mtbc-state-ft-rehearse" / "reach-left-2-seed0" / "config.json").read_text()
+    )
+    assert rehearsed["train"]["steps"] == 2 * mtbc_ft["train"]["steps"] == 4
+    assert rehearsed["rehearse"]["tasks"] == ["reach-right", "reach-up"] and "rehearse" not in mtbc_ft
+    assert "mtbc-state-ft-rehearse vs mtbc-state-ft" in text.replace("`", "")
     # mtbc-state-long: the same network trained the preset's long_steps, not gen_steps
     steps = {
         k: json.loads((work / k / "seed0" / "train_summary.json").read_text())["step"]

@@ -295,3 +295,46 @@ def test_retrieve_and_play_plays_the_nearest_fragments_actions(world, tmp_path) 
     assert policy.retrieved_tasks == ["hammer-v3"] and policy.needs_observation()
     with pytest.raises(UserError, match="no fragment of the demos' task"):
         build_play(bank, world[4], tmp_path / "play2")
+
+
+def test_rehearsal_fills_its_share_of_each_batch_with_the_pretrainings_tasks(world) -> None:
+    root, enc, demos, _, new = world
+    feats = cache_features(LeRobotDataset(demos), enc, list(CAMS), root / "cache", progress=False)
+    target = cache_features(LeRobotDataset(new), enc, list(CAMS), root / "cache", progress=False)
+    from raea.policy.configuration_raea import RAEAConfig
+
+    cfg = RAEAConfig(d_model=32, k=0, fragment_length=4, chunk=2, n_cameras=2)
+    src = DemoBatchSource(target, cfg, demo_normalizer(feats), rehearsal=feats, rehearsal_fraction=0.25)
+    assert len(src) == sum(f.length for f in target)  # the target's samples only
+    for step in range(5):
+        rng = np.random.default_rng([0, step])
+        pick = rng.integers(0, src.own, 8)
+        pick[:2] = rng.integers(src.own, len(src.index), 2)
+        tasks = [src.features[src.index[s, 0]].task for s in pick]
+        assert tasks[2:] == ["door-lock-v3"] * 6 and "door-lock-v3" not in tasks[:2]
+        batch = src.batch(step, 8)
+        assert K.ACTION in batch and batch[K.ACTION].shape[0] == 8
+    assert sum(len(b[K.ACTION]) for b in src.batches_in_order(4)) == len(src)  # validation: the target's
+    with pytest.raises(UserError, match="fraction"):
+        DemoBatchSource(target, cfg, demo_normalizer(feats), rehearsal=feats, rehearsal_fraction=1.0)
+    retrieving = RAEAConfig(d_model=32, k=2, fragment_length=4, chunk=2, n_cameras=2)
+    with pytest.raises(UserError, match="retrieves k=2"):
+        DemoBatchSource(target, retrieving, demo_normalizer(feats), object(), rehearsal=feats)
+
+
+def test_rehearse_fine_tune_keeps_the_inits_tasks_less_the_targets(world, tmp_path) -> None:
+    root, enc, demos, _, new = world
+    with pytest.raises(UserError, match="needs --init"):
+        train_cmd(tmp_path, new, None, "x", k=0, rehearse=demos)
+    with pytest.raises(UserError, match="--rehearse-fraction"):
+        train_cmd(tmp_path, new, None, "x", k=0, rehearse=demos, init=demos, rehearse_fraction=0.0)
+    base = train_cmd(root, demos, None, "mtbc", k=0, tasks="drawer-open-v3,hammer-v3", steps=2)
+    run_training(base, encoder=enc)
+    tuned = train_cmd(tmp_path, new, None, "tuned", init=base.out, rehearse=demos, steps=3)
+    summary = run_training(tuned, encoder=enc)
+    cfg = json.loads((tuned.out / "config.json").read_text())
+    assert cfg["rehearse"]["tasks"] == ["drawer-open-v3", "hammer-v3"]  # reach-v3: not the init's
+    assert cfg["rehearse"]["episodes"] == 6 and cfg["train_tasks"] == ["door-lock-v3"]
+    assert summary["samples"] == 20  # the target's 2 episodes of 10 steps
+    with pytest.raises(UserError, match="none of the tasks"):
+        run_training(train_cmd(tmp_path, new, None, "none", init=base.out, rehearse=new), encoder=enc)

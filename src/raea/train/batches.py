@@ -8,7 +8,7 @@ Samples are every ``(episode, t)`` of the demos; each sample's retrieved fragmen
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -42,10 +42,14 @@ class DemoBatchSource:
     The retrieval of all samples is recomputed once per epoch (one batched call per episode). With
     ``fragment_dropout`` p > 0, each retrieved fragment of a training batch is emptied with probability p
     (whole-fragment dropout; not in the paper), so the generator also learns from fewer fragments.
+    ``rehearsal``: episodes of other tasks (a pretraining's) that fill ``rehearsal_fraction`` of every
+    training batch, so that a fine-tune on a few demos keeps what the network learnt; ``len`` and
+    validation count the target samples only. Retrieval-off networks only.
 
     Raises:
         ValueError: ``config.k > 0`` without a retriever, ``query`` not in :data:`QUERY_MODES`, or
             ``fragment_dropout`` outside [0, 1].
+        UserError: rehearsal with retrieval, or a fraction outside (0, 1).
     """
 
     def __init__(
@@ -61,6 +65,8 @@ class DemoBatchSource:
         scope: str = "all",
         instruction_dropout: float = 0.0,
         memory_demos: tuple[int, int] | None = None,
+        rehearsal: Sequence[EpisodeFeatures] = (),
+        rehearsal_fraction: float = 0.5,
     ) -> None:
         if config.retrieval and retriever is None:
             raise UserError(f"config.k={config.k} needs a retriever (a bank); pass k=0 for plain BC")
@@ -68,6 +74,13 @@ class DemoBatchSource:
         for name, p in (("fragment_dropout", fragment_dropout), ("instruction_dropout", instruction_dropout)):
             if not 0.0 <= p <= 1.0:
                 raise UserError(f"{name} must be in [0, 1], got {p!r}")
+        if rehearsal and config.retrieval:
+            raise UserError(
+                f"rehearsal mixes other tasks' episodes into a retrieval-off network's batches; this one "
+                f"retrieves k={config.k} fragments"
+            )
+        if rehearsal and not 0.0 < rehearsal_fraction < 1.0:
+            raise UserError(f"the rehearsal fraction must be in (0, 1), got {rehearsal_fraction!r}")
         if scope not in ("all", "task"):
             raise UserError(f"training retrieval scope must be 'all' or 'task', got {scope!r}")
         self.scope, self.instruction_dropout = scope, instruction_dropout
@@ -78,14 +91,19 @@ class DemoBatchSource:
             pairs = set(zip(bank.column("task"), bank.column("episode_key"), strict=True))
             for task, key in sorted(pairs):
                 self._task_keys.setdefault(str(task), []).append(str(key))
-        self.features, self.config, self.normalizer = features, config, normalizer
+        self.config, self.normalizer = config, normalizer
         self.retriever, self.seed, self.query, self.training = retriever, seed, query, training
         self.fragment_dropout = fragment_dropout
-        self.index = np.asarray([(e, t) for e, f in enumerate(features) for t in range(f.length)], np.int64)
+        self.own = sum(f.length for f in features)  # target samples come first in the index
+        self.features = [*features, *rehearsal]
+        self.rehearsal_fraction = rehearsal_fraction if rehearsal else 0.0
+        self.index = np.asarray(
+            [(e, t) for e, f in enumerate(self.features) for t in range(f.length)], np.int64
+        ).reshape(-1, 2)
         self._epoch: tuple[int, np.ndarray, np.ndarray] | None = None  # (epoch, paraphrase, ids)
 
     def __len__(self) -> int:
-        return len(self.index)
+        return self.own
 
     def _epoch_state(self, epoch: int) -> tuple[np.ndarray, np.ndarray]:
         if self._epoch is not None and self._epoch[0] == epoch:
@@ -127,7 +145,10 @@ class DemoBatchSource:
         per_epoch = max(1, len(self.index) // batch_size)
         para, ids = self._epoch_state(step // per_epoch)
         rng = np.random.default_rng([self.seed, step])
-        pick = rng.integers(0, len(self.index), batch_size)
+        pick = rng.integers(0, self.own, batch_size)
+        rehearse = int(round(self.rehearsal_fraction * batch_size)) if self.training else 0
+        if rehearse:
+            pick[:rehearse] = rng.integers(self.own, len(self.index), rehearse)
         ret = ids[pick]
         if self.training and self.fragment_dropout > 0:
             ret = np.where(rng.random(ret.shape) < self.fragment_dropout, -1, ret)  # -1 = empty slot
@@ -139,8 +160,8 @@ class DemoBatchSource:
     def batches_in_order(self, batch_size: int) -> Iterator[dict[str, Tensor]]:
         """Every sample once, in order, with epoch 0's paraphrases and retrieval (validation)."""
         para, ids = self._epoch_state(0)
-        for lo in range(0, len(self.index), batch_size):
-            pick = np.arange(lo, min(lo + batch_size, len(self.index)))
+        for lo in range(0, self.own, batch_size):
+            pick = np.arange(lo, min(lo + batch_size, self.own))
             yield self._gather(pick, para[pick], ids[pick])
 
     def _gather(

@@ -122,6 +122,11 @@ class TrainCmd:
         video_frames: past frames of the "video" observation.
         pointcloud_bounds: the workspace box the point-cloud encoder renders, "xmin,ymin,zmin,xmax,ymax,zmax"
             in metres (default: the demos' suite's).
+        rehearse: demos of other tasks to rehearse while fine-tuning (needs --init, a retrieval-off run): the tasks of
+            this dataset that the --init network was trained on, less the target demos', fill
+            --rehearse-fraction of every batch, so that a fine-tune on a few demos keeps what the
+            pretraining learnt (the pretraining's own demos, typically).
+        rehearse_fraction: the share of each batch drawn from --rehearse, in (0, 1).
         val_demos: held-out demonstrations of the same tasks; after training, the action-chunk MSE on them
             (no query dropout) goes into train_summary.json as ``val_mse``. Choose settings on this, never
             on evaluation rollouts.
@@ -167,6 +172,8 @@ class TrainCmd:
     fragment_tokens: str = "all"
     video_frames: int = DEFAULT_VIDEO_FRAMES
     pointcloud_bounds: str | None = None
+    rehearse: Path | None = None
+    rehearse_fraction: float = 0.5
     val_demos: Path | None = None
     batch_size: int = 32
     d_model: int = 64
@@ -228,11 +235,22 @@ class TrainCmd:
             )
         if self.anchor_training is not None and (self.k == 0 or self.bank is None):
             raise UserError("--anchor-training anchors to a retrieved fragment: it needs --bank and --k >= 1")
+        if self.rehearse is not None and self.init is None:
+            raise UserError(
+                "--rehearse keeps a pretraining's tasks in view while fine-tuning: it needs --init"
+            )
+        if not 0.0 < self.rehearse_fraction < 1.0:
+            raise UserError(f"--rehearse-fraction must be in (0, 1), got {self.rehearse_fraction}")
         if self.method is not None and not METHOD_LABEL.fullmatch(self.method):
             raise UserError(f"--method must be 1-40 letters, digits, '-' or '_', got {self.method!r}")
         if self.lr is not None and not 0.0 < self.lr < 10.0:
             raise UserError(f"--lr must be in (0, 10), got {self.lr}")
-        for flag, path in (("--demos", self.demos), ("--val-demos", self.val_demos), ("--init", self.init)):
+        for flag, path in (
+            ("--demos", self.demos),
+            ("--val-demos", self.val_demos),
+            ("--init", self.init),
+            ("--rehearse", self.rehearse),
+        ):
             if path is not None and not path.is_dir():
                 raise UserError(
                     f"{flag} {str(path)!r} {'is not a folder' if path.exists() else 'does not exist'}"
@@ -501,9 +519,11 @@ RESUME_FREE = (
     "val_demos",
     "demos",
     "bank",
+    "rehearse",
 )
 """``raea train`` options that may differ between a run and its resumption (they do not change what it learns;
-the demos and the bank are compared by their resolved paths and content fingerprints instead)."""
+the demos and the bank are compared by their resolved paths and content fingerprints instead, the rehearsed
+demos by their fingerprint)."""
 
 
 @dataclass
@@ -588,6 +608,7 @@ def _prepare(cmd: TrainCmd, encoder: Any | None, init: _Init | None = None) -> _
     else:
         config = _generator_config(cmd, features, bank, cameras)
         normalizer = demo_normalizer(features, bank)
+    rehearsal = _rehearsal(cmd, init, encoder, cameras, cache, bounds, features) if init is not None else []
     rcfg = RetrieverConfig(k=max(config.k, 1), diversity_threshold=cmd.diversity_threshold)
     retriever = Retriever(bank, encoder, rcfg) if bank is not None else None
     source = DemoBatchSource(
@@ -601,13 +622,57 @@ def _prepare(cmd: TrainCmd, encoder: Any | None, init: _Init | None = None) -> _
         scope="all" if cmd.scope == "all" else "task",
         instruction_dropout=cmd.instruction_dropout,
         memory_demos=parse_memory_demos(cmd.memory_demos),
+        rehearsal=rehearsal,
+        rehearsal_fraction=cmd.rehearse_fraction,
     )
     run = _run_config(cmd, dataset, cameras, features, memory, encoder, rcfg).with_updates(
         generator=config.to_dict()
     )
+    if cmd.rehearse is not None:
+        run = run.with_updates(
+            rehearse={
+                "fingerprint": dataset_fingerprint(open_dataset(cmd.rehearse)),
+                "tasks": sorted({f.task for f in rehearsal}),
+                "episodes": len(rehearsal),
+            }
+        )
     return _Prepared(
         dataset, cameras, encoder, cache, bounds, features, config, normalizer, retriever, source, run, init
     )
+
+
+def _rehearsal(
+    cmd: TrainCmd, init: _Init, encoder: Any, cameras: list[str], cache: Path, bounds: Any, target: list
+) -> list:
+    """``--rehearse``'s episodes: its tasks that the ``--init`` network was trained on, less the target's."""
+    if cmd.rehearse is None:
+        return []
+    dataset = open_dataset(cmd.rehearse)
+    missing = [c for c in cameras if c not in dataset_views(dataset)]
+    if missing:
+        raise UserError(f"--rehearse {str(cmd.rehearse)!r} lacks the network's views {missing}")
+    keep = set(init.run.train_tasks) - {f.task for f in target}
+    tasks = {str(dataset.episode_meta(i)["task"]) for i in range(len(dataset))}
+    if not keep & tasks:
+        raise UserError(
+            f"--rehearse {str(cmd.rehearse)!r} holds none of the tasks the --init network was trained on "
+            f"(other than the target's): it has {sorted(tasks)}"
+        )
+    features = demo_features(
+        dataset,
+        encoder,
+        cameras,
+        cache,
+        instruction=cmd.instruction,
+        observation=parse_observation(cmd.observation),
+        pointcloud_bounds=bounds,
+        tokens=cmd.tokens,
+        progress=cmd.progress,
+    )
+    features = [f for f in features if f.task in keep]
+    for emb in sorted({f.embodiment for f in features}):
+        init.normalizer.get("action", emb)
+    return features
 
 
 def _settings(run: RunConfig) -> dict[str, Any]:
@@ -621,6 +686,7 @@ def _settings(run: RunConfig) -> dict[str, Any]:
         "bank_identity": run.get("bank_identity"),
         "encoder_identity": run.get("encoder_identity"),
         "generator": run.get("generator"),
+        "rehearse": run.get("rehearse"),
         "train": train,
     }
 

@@ -20,7 +20,8 @@ then every method rolls out from the same starts:
 - ``mtbc``: multi-task BC, zero-shot (it never saw the demos; evaluated once, N = 0); ``mtbc-ft``:
   fine-tuned on the N demos (``mtbc-state``, ``mtbc-state-ft``: the same on the state view;
   ``mtbc-state-long``, ``-long-ft``: trained the preset's ``long_steps`` whatever ``--gen-steps`` says;
-  ``mtbc-state-wide``, ``-wide-ft``: trained on ``wide_episodes`` demos a training task);
+  ``mtbc-state-wide``, ``-wide-ft``: trained on ``wide_episodes`` demos a training task;
+  ``mtbc-state-ft-rehearse``: the fine-tune rehearsing the network's training demos, half of every batch);
 - ``bc``: per-task BC on the N demos (the retrieval-off network of ``raea reproduce``); ``raea``:
   per-task RAEA retrieving from the training tasks' bank (the paper's rule);
 - ``play``: retrieve-and-play, the nearest fragment of the task's memory played (deterministic: one seed);
@@ -54,13 +55,13 @@ from raea.eval.reproduce.generalist_presets import (
     BLIND,
     FEW,
     KIND,
-    LONG_FINE_TUNE,
     METHODS,
     MULTITASK_BC,
     RELATIVE,
     SEES_STATE,
     STATE,
     GeneralistPreset,
+    fine_tune_options,
     on_state,
 )
 from raea.sim.base import SuiteSpec, get_suite
@@ -76,6 +77,7 @@ FINE_TUNED = (
     "gen-state-ft-long",
     "mtbc-ft",
     "mtbc-state-ft",
+    "mtbc-state-ft-rehearse",
     "mtbc-state-long-ft",
     "mtbc-state-wide-ft",
     *MULTITASK_BC,
@@ -340,7 +342,6 @@ def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
         run_training(cmd)
     elif m in FINE_TUNED:
         kind = KIND[m]
-        steps = 0 if m in MULTITASK_BC else p.task_steps if m in LONG_FINE_TUNE else p.ft_steps
         # the instruction is dropped as often as in the network's own training (gen-state: always)
         dropout = SEES_STATE["instruction_dropout"] if state else p.gen.get("instruction_dropout", 0.0)
         retrieves = kind not in MULTITASK_BC
@@ -350,11 +351,9 @@ def make_run(g: Generalist, job: Job, threads: int | None = None) -> None:
             out=job.run,
             bank=g.bank(job.demos, state) if retrieves else None,
             init=g.generalist(kind, job.seed),
-            steps=steps,
-            lr=p.ft_lr,
             retrieval_scope="task" if retrieves else "all",
             batch_size=int(p.gen.get("batch_size", 32)),
-            checkpoint_every=max(steps, 1),
+            **fine_tune_options(p, m, g.work / "demos" / "train"),
             **options,
             **common,
         )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from raea.errors import UserError, suggest
@@ -51,6 +52,11 @@ METHODS: dict[str, str] = {
         "mtbc-state-ft anchored at inference to the task's memory (the same weights; its network retrieves "
         "nothing, the memory serves the anchoring alone)"
     ),
+    "mtbc-state-ft-rehearse": (
+        "mtbc-state fine-tuned on the N demos with its training tasks rehearsed: half of every batch from "
+        "its own training demos, twice the steps (the N demos seen as often as in mtbc-state-ft)"
+    ),
+    "mtbc-state-ft-rehearse-anchor": "mtbc-state-ft-rehearse anchored at inference to the task's memory",
     "mtbc-state-long": (
         "mtbc-state trained the preset's long_steps (the paper budget, 20,000) even where --gen-steps "
         "shortens the other networks, zero-shot"
@@ -93,6 +99,8 @@ KIND: dict[str, str] = {
     "gen-state-ft-long-anchor": "gen-state",
     "mtbc-state": "mtbc-state",
     "mtbc-state-ft": "mtbc-state",
+    "mtbc-state-ft-rehearse": "mtbc-state",
+    "mtbc-state-ft-rehearse-anchor": "mtbc-state",
     "mtbc-state-long": "mtbc-state-long",
     "mtbc-state-long-ft": "mtbc-state-long",
     "mtbc-state-wide": "mtbc-state-wide",
@@ -105,6 +113,7 @@ ANCHORED: dict[str, str] = {
     "gen-state-ft-anchor": "gen-state-ft",
     "gen-state-ft-long-anchor": "gen-state-ft-long",
     "mtbc-state-ft-anchor": "mtbc-state-ft",
+    "mtbc-state-ft-rehearse-anchor": "mtbc-state-ft-rehearse",
     "mtbc-state-long-ft-anchor": "mtbc-state-long-ft",
     "mtbc-state-wide-ft-anchor": "mtbc-state-wide-ft",
     "bc-state-anchor": "bc-state",
@@ -135,11 +144,17 @@ episodes more than the rest of the comparison, about half an hour on 2 cores).""
 LONG_FINE_TUNE = ("gen-state-ft-long",)
 """The fine-tuned methods that train ``task_steps`` steps (per-task BC's budget) rather than ``ft_steps``."""
 
+REHEARSED = ("mtbc-state-ft-rehearse",)
+"""The fine-tuned methods that rehearse their network's training demos (``raea train --rehearse``):
+``rehearse_fraction`` of every batch, for ``ft_steps / (1 - rehearse_fraction)`` steps, so that the N demos
+are seen as often as in the plain fine-tune."""
+
 VARIANT_OF: dict[str, str] = {
     **ANCHORED,
     "gen-state-ft-long": "gen-state-ft",
     "mtbc-state-long-ft": "mtbc-state-ft",
     "mtbc-state-wide-ft": "mtbc-state-ft",
+    "mtbc-state-ft-rehearse": "mtbc-state-ft",
 }
 """Method -> the method it differs from by one change; the report pairs the two, from the same starts."""
 
@@ -198,6 +213,8 @@ class GeneralistPreset:
         long_steps: the ``-long`` networks' training steps (``mtbc-state-long``), which ``--gen-steps``
             does not change: the CPU comparison shortens the others to 4,000.
         task_steps: per-task BC / RAEA training steps (and the :data:`LONG_FINE_TUNE` methods').
+        rehearse_fraction: the share of each fine-tune batch the :data:`REHEARSED` methods draw from their
+            network's training demos.
         fragment_length, stride: the bank's fragments (8 steps every 4: half the retrieved tokens of the
             default 16, which a many-task training run pays for at every step).
         anchor: the anchoring lambda of ``gen-anchor``.
@@ -225,6 +242,7 @@ class GeneralistPreset:
     ft_steps: int = 300
     ft_lr: float = 3e-4
     task_steps: int = 1000
+    rehearse_fraction: float = 0.5
     fragment_length: int = 8
     stride: int = 4
     anchor: float = 10.0
@@ -294,6 +312,25 @@ PRESETS: dict[str, GeneralistPreset] = {
         videos=0,
     ),
 }
+
+
+def fine_tune_options(p: GeneralistPreset, method: str, rehearse: Path | None = None) -> dict[str, Any]:
+    """``raea train`` options of ``method``'s fine-tune: steps, learning rate, checkpointing and (a
+    :data:`REHEARSED` method, which needs ``rehearse``: its network's training demos) the rehearsal."""
+    if method in MULTITASK_BC:
+        steps = 0
+    elif method in LONG_FINE_TUNE:
+        steps = p.task_steps
+    elif method in REHEARSED:
+        steps = round(p.ft_steps / (1.0 - p.rehearse_fraction))
+    else:
+        steps = p.ft_steps
+    options: dict[str, Any] = {"steps": steps, "lr": p.ft_lr, "checkpoint_every": max(steps, 1)}
+    if method in REHEARSED:
+        if rehearse is None:
+            raise ValueError(f"{method} rehearses its network's training demos: give them")
+        options |= {"rehearse": rehearse, "rehearse_fraction": p.rehearse_fraction}
+    return options
 
 
 def check_preset(name: str) -> GeneralistPreset:
