@@ -37,9 +37,9 @@ from anchor_validation import VALIDATION_TASKS, collect_first_demos
 
 CANDIDATES = {"mtbc-state": "train", "mtbc-state-wide": "train-wide"}
 """Candidate network -> its pretraining demos under the comparison's ``WORK/demos``."""
-RECIPES = {"mtbc-state-ft-rehearse": "mtbc-state"}
-"""Fine-tune recipes besides ``mtbc-state-ft``'s (``--extend``) -> the candidate network they fine-tune:
-``-rehearse`` is ``mtbc-state-ft-rehearse``'s recipe (the pretraining's tasks rehearsed)."""
+RECIPES = {"mtbc-state-ft-rehearse": "mtbc-state", "mtbc-state-ft-long": "mtbc-state"}
+"""Fine-tune recipes besides ``mtbc-state-ft``'s, each the comparison's method of that name
+(``--extend``: added to an earlier result) -> the candidate network they fine-tune."""
 
 
 def _pretrain(work: Path, out: Path, demos: str, exclude: str, seed: int, steps: int) -> None:
@@ -64,9 +64,11 @@ def _pretrain(work: Path, out: Path, demos: str, exclude: str, seed: int, steps:
     )
 
 
-def _fine_tune(demos: Path, out: Path, init: Path | None, seed: int, rehearse: Path | None = None) -> None:
-    """``mtbc-state-ft``'s fine-tune of ``init`` on ``demos`` (with ``rehearse``: ``mtbc-state-ft-rehearse``'s,
-    those demos rehearsed), or (``init`` None) ``bc-state``'s training."""
+def _fine_tune(
+    demos: Path, out: Path, init: Path | None, seed: int, rehearse: Path | None = None, method: str = ""
+) -> None:
+    """``method``'s fine-tune of ``init`` on ``demos`` (``mtbc-state-ft`` or one of :data:`RECIPES`;
+    ``rehearse``: the network's pretraining demos), or (``init`` None) ``bc-state``'s training."""
     from raea.eval.reproduce.generalist_presets import PRESETS, STATE, fine_tune_options
     from raea.train.commands import TrainCmd, run_training
 
@@ -77,7 +79,7 @@ def _fine_tune(demos: Path, out: Path, init: Path | None, seed: int, rehearse: P
     if init is None:
         cmd = TrainCmd(demos=demos, out=out, k=0, steps=p.task_steps, method="bc-state", **STATE, **common)
     else:
-        method = "mtbc-state-ft-rehearse" if rehearse else "mtbc-state-ft"
+        method = method or ("mtbc-state-ft-rehearse" if rehearse else "mtbc-state-ft")
         cmd = TrainCmd(
             demos=demos,
             out=out,
@@ -183,7 +185,11 @@ def validate(a: argparse.Namespace, ns: list[int], t0: float) -> dict[str, Any]:
         earlier = json.loads(a.extend.read_text())
         if (earlier["tasks"], earlier["seed"], earlier["demos"]) != (tasks, a.seed, ns):
             raise SystemExit(f"--extend {a.extend}: another task set, seed or N")
-        methods = {r: nets[c] for r, c in RECIPES.items() if r not in earlier["outcomes"]}
+        wanted = a.recipes.split(",") if a.recipes else list(RECIPES)
+        unknown = sorted(set(wanted) - set(RECIPES))
+        if unknown:
+            raise SystemExit(f"--recipes {unknown}: not in {list(RECIPES)}")
+        methods = {r: nets[RECIPES[r]] for r in wanted if r not in earlier["outcomes"]}
     rehearse = a.work / "demos" / CANDIDATES["mtbc-state"]
     runs = {
         (m, t, n): a.scratch / "runs" / f"{m}-{t}-{n}-seed{a.seed}{tag if methods[m] else ''}"
@@ -192,7 +198,7 @@ def validate(a: argparse.Namespace, ns: list[int], t0: float) -> dict[str, Any]:
     }
     _pool_map(
         [
-            (_fine_tune, demos[t, n], run, methods[m], a.seed, rehearse if m in RECIPES else None)
+            (_fine_tune, demos[t, n], run, methods[m], a.seed, rehearse, m if m in RECIPES else "")
             for (m, t, n), run in runs.items()
         ],
         a.workers,
@@ -258,6 +264,7 @@ def main() -> None:
     ap.add_argument(
         "--extend", type=Path, help="an earlier result: add RECIPES' fine-tunes to it (same starts)"
     )
+    ap.add_argument("--recipes", default="", help="with --extend: which RECIPES to add (default: all)")
     ap.add_argument("--screen", action="store_true", help="per-task BC on every training task: pick --tasks")
     ap.add_argument("--demos", default="1,3", help="the N of the fine-tune, comma-separated")
     ap.add_argument("--rollouts", type=int, default=30, help="validation rollouts per task, N and method")

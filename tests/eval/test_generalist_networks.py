@@ -80,6 +80,7 @@ def test_fine_tune_options_rehearse_for_twice_the_steps() -> None:
     assert fine_tune_options(p, "mtbc-state-ft") == {"steps": 300, "lr": 3e-4, "checkpoint_every": 300}
     assert fine_tune_options(p, "mtbc-state")["steps"] == 0
     assert fine_tune_options(p, "gen-state-ft-long")["steps"] == p.task_steps
+    assert fine_tune_options(p, "mtbc-state-ft-long")["steps"] == p.task_steps
     rehearsed = fine_tune_options(p, "mtbc-state-ft-rehearse", tmp := G.Path("train"))
     assert rehearsed == {
         "steps": 600,

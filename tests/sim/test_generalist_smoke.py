@@ -51,6 +51,8 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         "mtbc-state",
         "mtbc-state-ft",
         "mtbc-state-ft-anchor",
+        "mtbc-state-ft-long",
+        "mtbc-state-ft-long-anchor",
         "mtbc-state-ft-rehearse",
         "mtbc-state-ft-rehearse-anchor",
         "mtbc-state-long",
@@ -74,7 +76,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
         gen["num_demos"] == 2 and gen["memory_tasks"] == ["reach-left"] and gen["retrieval_scope"] == "task"
     )
     cells = list((report / "cells").rglob("*.json"))
-    assert len(cells) == 2 * 33 + 4 + 2  # 33 methods at each N, zero-shot MT-BC (4 networks) once, references
+    assert len(cells) == 2 * 35 + 4 + 2  # 35 methods at each N, zero-shot MT-BC (4 networks) once, references
     interp = json.loads((work / "runs" / "gen-interp" / "reach-left-2-seed0" / "config.json").read_text())
     assert interp["generator"]["anchor_lambda"] > 0 and interp["init"]["path"].endswith("gen-interp/seed0")
     blind_kinds = (
@@ -123,6 +125,7 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     for base in (
         "bc-state",
         "mtbc-state-ft",
+        "mtbc-state-ft-long",
         "mtbc-state-ft-rehearse",
         "mtbc-state-long-ft",
         "mtbc-state-wide-ft",
@@ -145,6 +148,10 @@ def test_the_generalist_comparison_runs_end_to_end(toy, tmp_path) -> None:
     assert rehearsed["train"]["steps"] == 2 * mtbc_ft["train"]["steps"] == 4
     assert rehearsed["rehearse"]["tasks"] == ["reach-right", "reach-up"] and "rehearse" not in mtbc_ft
     assert "mtbc-state-ft-rehearse vs mtbc-state-ft" in text.replace("`", "")
+    long_ft = json.loads(
+        (work / "runs" / "mtbc-state-ft-long" / "reach-left-2-seed0" / "config.json").read_text()
+    )
+    assert long_ft["train"]["steps"] == 3 and "mtbc-state-ft-long vs mtbc-state-ft" in text.replace("`", "")
     # mtbc-state-long: the same network trained the preset's long_steps, not gen_steps
     steps = {
         k: json.loads((work / k / "seed0" / "train_summary.json").read_text())["step"]

@@ -52,6 +52,8 @@ METHODS: dict[str, str] = {
         "mtbc-state-ft anchored at inference to the task's memory (the same weights; its network retrieves "
         "nothing, the memory serves the anchoring alone)"
     ),
+    "mtbc-state-ft-long": "mtbc-state fine-tuned on the N demos for as many steps as per-task BC trains",
+    "mtbc-state-ft-long-anchor": "mtbc-state-ft-long anchored at inference to the task's memory",
     "mtbc-state-ft-rehearse": (
         "mtbc-state fine-tuned on the N demos with its training tasks rehearsed: half of every batch from "
         "its own training demos, twice the steps (the N demos seen as often as in mtbc-state-ft)"
@@ -99,6 +101,8 @@ KIND: dict[str, str] = {
     "gen-state-ft-long-anchor": "gen-state",
     "mtbc-state": "mtbc-state",
     "mtbc-state-ft": "mtbc-state",
+    "mtbc-state-ft-long": "mtbc-state",
+    "mtbc-state-ft-long-anchor": "mtbc-state",
     "mtbc-state-ft-rehearse": "mtbc-state",
     "mtbc-state-ft-rehearse-anchor": "mtbc-state",
     "mtbc-state-long": "mtbc-state-long",
@@ -113,6 +117,7 @@ ANCHORED: dict[str, str] = {
     "gen-state-ft-anchor": "gen-state-ft",
     "gen-state-ft-long-anchor": "gen-state-ft-long",
     "mtbc-state-ft-anchor": "mtbc-state-ft",
+    "mtbc-state-ft-long-anchor": "mtbc-state-ft-long",
     "mtbc-state-ft-rehearse-anchor": "mtbc-state-ft-rehearse",
     "mtbc-state-long-ft-anchor": "mtbc-state-long-ft",
     "mtbc-state-wide-ft-anchor": "mtbc-state-wide-ft",
@@ -141,7 +146,7 @@ ON_REQUEST = (
 shortens it; the ``-wide`` ones need ``wide_episodes`` demos of every training task collected (1,350
 episodes more than the rest of the comparison, about half an hour on 2 cores)."""
 
-LONG_FINE_TUNE = ("gen-state-ft-long",)
+LONG_FINE_TUNE = ("gen-state-ft-long", "mtbc-state-ft-long")
 """The fine-tuned methods that train ``task_steps`` steps (per-task BC's budget) rather than ``ft_steps``."""
 
 REHEARSED = ("mtbc-state-ft-rehearse",)
@@ -154,6 +159,7 @@ VARIANT_OF: dict[str, str] = {
     "gen-state-ft-long": "gen-state-ft",
     "mtbc-state-long-ft": "mtbc-state-ft",
     "mtbc-state-wide-ft": "mtbc-state-ft",
+    "mtbc-state-ft-long": "mtbc-state-ft",
     "mtbc-state-ft-rehearse": "mtbc-state-ft",
 }
 """Method -> the method it differs from by one change; the report pairs the two, from the same starts."""
