@@ -14,11 +14,15 @@ The candidates are the comparison's own ``mtbc-state`` (20 demos a training task
 (50), whose order the evaluation knows (``mtbc-state-wide-ft`` - ``mtbc-state-ft``: -5.6 and -5.1 points at
 N = 1 and 3): a validation that is to choose settings must first give that order. Tasks that per-task BC
 solves always or never cannot give it; ``--screen`` finds the ones that can (per-task BC alone on every
-training task, from starts no validation uses) and prints them for ``--tasks``.
+training task, from starts no validation uses) and prints them for ``--tasks``. ``--extend`` adds fine-tune
+recipes (:data:`RECIPES`, the comparison's methods of those names) to an earlier result, on its networks
+and starts, so each is paired with what was run before.
 
     python benchmarks/transfer_validation.py --work out/generalist/cmp --scratch out/transfer-val \
         --out benchmarks/results/transfer_validation_state.json
     python benchmarks/transfer_validation.py --pool seed0.json,seed1.json --out pooled.json  # seeds pooled
+    python benchmarks/transfer_validation.py --work out/generalist/cmp --scratch out/transfer-val \
+        --extend seed0.json --recipes mtbc-state-ft-long --out seed0-long.json   # one more recipe
     python benchmarks/transfer_validation.py --screen --rollouts 10 --work out/generalist/cmp \
         --scratch out/transfer-val --out benchmarks/results/transfer_validation_screen.json
 """

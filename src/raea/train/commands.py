@@ -584,18 +584,7 @@ def _prepare(cmd: TrainCmd, encoder: Any | None, init: _Init | None = None) -> _
             f"{STATE_VIEW!r} view sees the state alone"
         )
     bounds = _pointcloud_bounds(cmd, dataset) if "pointcloud" in observation else None
-    features = demo_features(
-        dataset,
-        encoder,
-        cameras,
-        cache,
-        instruction=cmd.instruction,
-        observation=observation,
-        pointcloud_bounds=bounds,
-        tokens=cmd.tokens,
-        progress=cmd.progress,
-    )
-    features = [f for f in features if f.task in keep]
+    features = _features(cmd, dataset, encoder, cameras, cache, bounds, keep)
     if init is not None:
         config, normalizer = init.config, init.normalizer
         if bank is not None and bank.fragment_length != config.fragment_length:
@@ -641,6 +630,30 @@ def _prepare(cmd: TrainCmd, encoder: Any | None, init: _Init | None = None) -> _
     )
 
 
+def _features(
+    cmd: TrainCmd,
+    dataset: EpisodeSource,
+    encoder: Any,
+    cameras: list[str],
+    cache: Path,
+    bounds: Any,
+    keep: set,
+) -> list:
+    """The cached features of ``dataset``'s episodes of the tasks ``keep``, as ``cmd`` asks for them."""
+    features = demo_features(
+        dataset,
+        encoder,
+        cameras,
+        cache,
+        instruction=cmd.instruction,
+        observation=parse_observation(cmd.observation),
+        pointcloud_bounds=bounds,
+        tokens=cmd.tokens,
+        progress=cmd.progress,
+    )
+    return [f for f in features if f.task in keep]
+
+
 def _rehearsal(
     cmd: TrainCmd, init: _Init, encoder: Any, cameras: list[str], cache: Path, bounds: Any, target: list
 ) -> list:
@@ -658,18 +671,7 @@ def _rehearsal(
             f"--rehearse {str(cmd.rehearse)!r} holds none of the tasks the --init network was trained on "
             f"(other than the target's): it has {sorted(tasks)}"
         )
-    features = demo_features(
-        dataset,
-        encoder,
-        cameras,
-        cache,
-        instruction=cmd.instruction,
-        observation=parse_observation(cmd.observation),
-        pointcloud_bounds=bounds,
-        tokens=cmd.tokens,
-        progress=cmd.progress,
-    )
-    features = [f for f in features if f.task in keep]
+    features = _features(cmd, dataset, encoder, cameras, cache, bounds, keep)
     for emb in sorted({f.embodiment for f in features}):
         init.normalizer.get("action", emb)
     return features
