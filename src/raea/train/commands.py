@@ -122,8 +122,8 @@ class TrainCmd:
         video_frames: past frames of the "video" observation.
         pointcloud_bounds: the workspace box the point-cloud encoder renders, "xmin,ymin,zmin,xmax,ymax,zmax"
             in metres (default: the demos' suite's).
-        rehearse: demos of other tasks to rehearse while fine-tuning (needs --init, a retrieval-off run): the tasks of
-            this dataset that the --init network was trained on, less the target demos', fill
+        rehearse: demos of other tasks to rehearse while fine-tuning (needs --init, a retrieval-off run):
+            the tasks of this dataset that the --init network was trained on, less the target demos', fill
             --rehearse-fraction of every batch, so that a fine-tune on a few demos keeps what the
             pretraining learnt (the pretraining's own demos, typically).
         rehearse_fraction: the share of each batch drawn from --rehearse, in (0, 1).

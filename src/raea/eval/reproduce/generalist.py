@@ -21,7 +21,8 @@ then every method rolls out from the same starts:
   fine-tuned on the N demos (``mtbc-state``, ``mtbc-state-ft``: the same on the state view;
   ``mtbc-state-long``, ``-long-ft``: trained the preset's ``long_steps`` whatever ``--gen-steps`` says;
   ``mtbc-state-wide``, ``-wide-ft``: trained on ``wide_episodes`` demos a training task;
-  ``mtbc-state-ft-long``: fine-tuned as long as per-task BC trains; ``mtbc-state-ft-rehearse``: the fine-tune rehearsing the network's training demos, half of every batch);
+  ``mtbc-state-ft-long``: fine-tuned as long as per-task BC trains; ``mtbc-state-ft-rehearse``: the
+  fine-tune rehearsing the network's training demos, half of every batch);
 - ``bc``: per-task BC on the N demos (the retrieval-off network of ``raea reproduce``); ``raea``:
   per-task RAEA retrieving from the training tasks' bank (the paper's rule);
 - ``play``: retrieve-and-play, the nearest fragment of the task's memory played (deterministic: one seed);
