@@ -69,10 +69,16 @@ def _pretrain(work: Path, out: Path, demos: str, exclude: str, seed: int, steps:
 
 
 def _fine_tune(
-    demos: Path, out: Path, init: Path | None, seed: int, rehearse: Path | None = None, method: str = ""
+    demos: Path,
+    out: Path,
+    init: Path | None,
+    seed: int,
+    method: str = "mtbc-state-ft",
+    rehearse: Path | None = None,
 ) -> None:
     """``method``'s fine-tune of ``init`` on ``demos`` (``mtbc-state-ft`` or one of :data:`RECIPES`;
-    ``rehearse``: the network's pretraining demos), or (``init`` None) ``bc-state``'s training."""
+    ``rehearse``: the network's pretraining demos, for a recipe that rehearses them), or (``init`` None)
+    ``bc-state``'s training."""
     from raea.eval.reproduce.generalist_presets import PRESETS, STATE, fine_tune_options
     from raea.train.commands import TrainCmd, run_training
 
@@ -83,7 +89,6 @@ def _fine_tune(
     if init is None:
         cmd = TrainCmd(demos=demos, out=out, k=0, steps=p.task_steps, method="bc-state", **STATE, **common)
     else:
-        method = method or ("mtbc-state-ft-rehearse" if rehearse else "mtbc-state-ft")
         cmd = TrainCmd(
             demos=demos,
             out=out,
@@ -202,7 +207,15 @@ def validate(a: argparse.Namespace, ns: list[int], t0: float) -> dict[str, Any]:
     }
     _pool_map(
         [
-            (_fine_tune, demos[t, n], run, methods[m], a.seed, rehearse, m if m in RECIPES else "")
+            (
+                _fine_tune,
+                demos[t, n],
+                run,
+                methods[m],
+                a.seed,
+                m if m in RECIPES else "mtbc-state-ft",
+                rehearse,
+            )
             for (m, t, n), run in runs.items()
         ],
         a.workers,
